@@ -76,12 +76,19 @@ def coefficients(kp_q23, ki_q23, kd_q23, rate_hz, d_filter_hz):
             and 0 <= kd_q23 < KD_MAX << GAIN_Q):
         raise ValueError("gains out of range: 0 <= kp < 64, 0 <= ki < 32, 0 <= kd < 1")
     dt_us = period_us(rate_hz)
-    ki_shift = _KI_SHIFT_MAX
-    while True:  # the finest scale whose products stay in range
-        ki_step = (ki_q23 * dt_us * (1 << ki_shift) + 500_000) // 1_000_000
-        if ki_shift == 0 or ki_step * _E_MAX <= _INC_MAX:
-            break
-        ki_shift -= 1
+    # The finest scale whose products stay in range: the largest shift <= _KI_SHIFT_MAX with
+    # ki_step * _E_MAX <= _INC_MAX, else 0.  ki_step never decreases as the shift grows, so
+    # the test holds for every shift up to the answer and for none above: a binary search
+    # finds it in 5 tries (a scan down from 29 took up to 30 big-int products).
+    ki_dt = ki_q23 * dt_us
+    ki_shift, hi = 0, _KI_SHIFT_MAX
+    while ki_shift < hi:  # the answer is in [ki_shift, hi]
+        mid = (ki_shift + hi + 1) >> 1
+        if ((ki_dt << mid) + 500_000) // 1_000_000 * _E_MAX <= _INC_MAX:
+            ki_shift = mid
+        else:
+            hi = mid - 1
+    ki_step = ((ki_dt << ki_shift) + 500_000) // 1_000_000
     tf_us = filter_tf_us(d_filter_hz)
     den_us = tf_us + dt_us
     d_pole_q14 = ((tf_us << _POLE_Q) + den_us // 2) // den_us
