@@ -215,7 +215,11 @@ OBJECTIVES = {
 class StepMetrics:
     """Step-response figures per candidate (arrays of shape (N,)).
 
-    Measured on the plant's true rpm over the run's horizon, for the step of the setpoint
+    Measured on the speed as the board measures and logs it -- the true rpm quantised to
+    rpm_q4 when taken, before the loop's delay -- so that a prediction is scored as `host step`
+    scores the board's log.  (On the true speed, a residual below the measurement's 1/16 rpm,
+    which neither the controller nor the log can see, decided up to ~10 % of an ITAE over 10 s:
+    docs/tuning.md.)  Over the run's horizon, for the step of the setpoint
     from ``r0`` (0: from rest) to ``r``: every figure is of the change, the speed as the
     fraction ``(rpm - r0) / (r - r0)`` of the step.  Error integrals are rectangle sums at the
     control period of the error normalised by the step, ``e / (r - r0)``, so they compare
@@ -376,8 +380,9 @@ def _run(j, n, a, b, c, sp_q4, coef, cfg, rpm_out, meas_out, duty_out, table, x,
         rpm = 0.0
         for m in range(order):
             rpm += c[m] * x[xo + m]
+        taken_q4 = _quantise_q4(rpm * RPM_ONE)  # measured now, used `delay` steps later
         pending[po + (slot + delay if slot + delay < slots else slot + delay - slots)] = (
-            _quantise_q4(rpm * RPM_ONE))
+            taken_q4)
         y_q4 = pending[po + slot]
         slot = slot + 1 if slot + 1 < slots else 0
         request, sp_q12, prev_q4, d_q27, i_q27 = _pid_step(
@@ -389,7 +394,8 @@ def _run(j, n, a, b, c, sp_q4, coef, cfg, rpm_out, meas_out, duty_out, table, x,
             meas_out[k * n + j] = y_q4
             duty_out[k * n + j] = duty
         if measure:
-            acc = _track(acc, k, k * dt_s, (rpm - from_rpm) / step_size, duty, lo, hi)
+            acc = _track(acc, k, k * dt_s, (taken_q4 / RPM_ONE - from_rpm) / step_size, duty,
+                         lo, hi)
         _plant_step(a, b, x, xo, order, duty * _DUTY_LSB)
     if measure:
         _track_finish(acc, dt_s, table, j * _METRICS)
@@ -515,7 +521,8 @@ def _measure(rpm, duty_q27, n, step_rpm, from_rpm, dt_s, lo, hi, table):
     for j in range(n):
         acc = _track_start()
         for k in range(steps):
-            acc = _track(acc, k, k * dt_s, (rpm[k * n + j] - from_rpm) / step_size,
+            measured = _quantise_q4(rpm[k * n + j] * RPM_ONE) / RPM_ONE
+            acc = _track(acc, k, k * dt_s, (measured - from_rpm) / step_size,
                          duty_q27[k * n + j], lo, hi)
         _track_finish(acc, dt_s, table, j * _METRICS)
 

@@ -302,6 +302,31 @@ def test_figures_measured_while_running_equal_those_of_the_recorded_run():
     assert quiet.duty_q27 is None and np.array_equal(quiet.metrics.itae, run.metrics.itae)
 
 
+def test_figures_are_of_the_speed_as_measured_in_rpm_q4():
+    # A residual below half of 1/16 rpm reads as 0 on the board: it costs nothing, while one
+    # that reads as 1/16 rpm off does, and simulate scores the same quantised speed.
+    config = LoopConfig()
+    t = np.arange(2001) / config.rate_hz
+
+    def itae(rpm_offset):
+        rpm = np.full((t.size, 1), 200.0 + rpm_offset)
+        rpm[0] = 0.0
+        run = closedloop.LoopRun(t_s=t, rpm=rpm, rpm_q4=np.rint(rpm * 16).astype(np.int64),
+                                 duty_q27=np.full((t.size, 1), DUTY_ONE // 2), config=config)
+        return closedloop.step_metrics(run, 200.0).itae[0]
+
+    assert itae(-0.03) == itae(0.03) == 0.0
+    assert itae(-0.04) == pytest.approx(np.sum(t[1:]) / config.rate_hz / 16 / 200)
+    plant = discrete.discretise([400.0], np.polymul([0.5, 1], [0.05, 1]), config.rate_hz)
+    gains = closedloop.swarm_gains(*_random_gains(np.random.default_rng(3), 4), config)
+    run = closedloop.simulate(plant, gains, closedloop.step_setpoint_q4(150, 5, config), config,
+                              step_rpm=150.0)
+    quantised = closedloop.LoopRun(t_s=run.t_s, rpm=np.rint(run.rpm * 16) / 16,
+                                   rpm_q4=run.rpm_q4, duty_q27=run.duty_q27, config=config)
+    for j in range(4):
+        assert closedloop.step_metrics(quantised, 150.0).row(j) == run.metrics.row(j)
+
+
 def test_stability_test_agrees_with_the_roots():
     rng = np.random.default_rng(2)
     roots = rng.uniform(0.3, 1.1, (400, 5)) * np.exp(1j * rng.uniform(0, np.pi, (400, 5)))
