@@ -5,9 +5,10 @@
   on the board's loop (`closedloop.LoopConfig()`: the firmware's duty limit and slew);
   numba-compiled kernels (`host.jit`), timed warm (median of several runs; the machine is
   shared), the first call (compile, or load from numba's cache) reported apart;
-* (a) the same closed loop and step figures candidate by candidate as plain Python: the very
-  kernel code run without numba (`closedloop.simulate(..., compiled=False)`), on a few
-  candidates, extrapolated per evaluation (the margins, ~1 % of a compiled evaluation, left out);
+* (a) the same closed loop and step figures candidate by candidate as plain Python: the
+  reference driver `closedloop._loop` run without numba (`closedloop.simulate(...,
+  compiled=False)`; the compiled run's `_lockstep` runs the same step functions time-major, to
+  the same bits), on a few candidates, extrapolated per evaluation (the margins left out);
 * (b) python-control's step_response per candidate for the ideal continuous PID;
 * best cost at 2 550 evaluations, median over 5 seeds, on the motor above and on the paper's
   plant (output read as 100 rpm per unit, so that rpm_q4 resolves it): ours against scipy's
@@ -180,7 +181,7 @@ def _cache_hits() -> int:
 
     if not jit.COMPILED:
         return 0
-    return int(sum(sum(k.stats.cache_hits.values()) for k in (closedloop._loop,)))
+    return int(sum(sum(k.stats.cache_hits.values()) for k in (closedloop._lockstep,)))
 
 
 def raw_units_last_improvement(seed: int = 0) -> int:

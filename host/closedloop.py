@@ -21,10 +21,18 @@ What is modelled, per control period ``dt = 1/rate_hz``:
   duty equal to the firmware modules'.  Not modelled: the failsafes' cuts (brake, over-speed,
   stall), which end a step test rather than shape it.
 
-The loop is one kernel of scalar loops over candidates and time (`host.jit`): compiled by
-numba it runs a 50-candidate, 2 000-step swarm in ~2 ms; as plain Python the same code is the
-benchmark's baseline.  The step-response figures are accumulated as the loop runs (`_track`),
-and the same `_track` measures recorded or logged runs (`step_metrics`).
+The step is written once, as scalar functions valid in Python and in numba (`host.jit`):
+`_quantise_q4`, `_pid_step`, `_output`, `_track` (the step-response figures, accumulated as the
+loop runs; the same `_track` measures recorded or logged runs, `step_metrics`).  Two drivers run
+them over candidates and time, on the same arguments (`_kernel_args`) and to the same bits:
+
+* `_loop`, candidate by candidate, each over the whole horizon: the reference, and as plain
+  Python the benchmark's baseline (`simulate(..., compiled=False)`);
+* `_lockstep`, compiled (`simulate`'s default): step k of every candidate, then step k + 1, each
+  part of the step a loop across the candidates over arrays of their states, which LLVM
+  vectorises (the plant, the measurement, the figures) and whose PID steps, independent of one
+  another, overlap in the processor; a 50-candidate, 2 000-step swarm takes ~0.8 ms (`_loop`
+  compiled: ~2.8 ms, one candidate's long chain of dependent operations after the other).
 
 A run from an operating point R0 (`OperatingPoint`) starts as the board is after holding R0 for
 long: the plant at the equilibrium of the duty u0 = R0 / DC gain, every pending measurement at
@@ -296,7 +304,8 @@ def simulate(plant: DiscretePlant, gains: SwarmGains, setpoint_q4, config: LoopC
     record : bool
         Keep the (T, N) traces; False saves their memory when only the metrics are wanted.
     compiled : bool
-        False runs the kernel as plain Python (same results; for tests and the benchmark).
+        False runs the reference `_loop` as plain Python, candidate by candidate (the same
+        results; for tests and the benchmark's baseline).
     start : OperatingPoint, optional
         The steady state the run starts in (`operating_point`); None: at rest.
     """
@@ -315,7 +324,7 @@ def simulate(plant: DiscretePlant, gains: SwarmGains, setpoint_q4, config: LoopC
     traces = steps * n if record else 0
     args = _kernel_args(plant, gains, sp, n_sp, config, step_rpm, traces, start)
     if compiled:
-        _loop(*args)
+        _lockstep(*args)
     else:
         args = [a.tolist() for a in args]  # Python ints and floats, not numpy scalars
         jit.plain(_loop)(*args)
@@ -349,7 +358,7 @@ def _kernel_args(plant, gains, sp, n_sp, config, step_rpm, traces, start) -> lis
 
 @jit.kernel
 def _loop(a, b, c, sp_q4, coef, cfg, rpm_out, meas_out, duty_out, table, x, pending, rt):
-    """Every candidate's run (flat arrays; see `_kernel_args` and `_run`)."""
+    """Every candidate's run, one after the other (flat arrays; see `_kernel_args`, `_run`)."""
     n = len(coef) // _COEFS
     for j in range(n):
         _run(j, n, a, b, c, sp_q4, coef, cfg, rpm_out, meas_out, duty_out, table, x, pending,
@@ -375,6 +384,9 @@ def _run(j, n, a, b, c, sp_q4, coef, cfg, rpm_out, meas_out, duty_out, table, x,
     measure = step_rpm != from_rpm
     step_size = step_rpm - from_rpm if measure else 1.0
     acc = _track_start()
+    o = j * _COEFS
+    coef_j = (coef[o], coef[o + 1], coef[o + 2], coef[o + 3], coef[o + 4], coef[o + 5],
+              coef[o + 6], coef[o + 7])
     slot = 0  # pending[po + slot] is read now and refilled, so it is read again `slots` later
     for k in range(steps):
         rpm = 0.0
@@ -386,7 +398,7 @@ def _run(j, n, a, b, c, sp_q4, coef, cfg, rpm_out, meas_out, duty_out, table, x,
         y_q4 = pending[po + slot]
         slot = slot + 1 if slot + 1 < slots else 0
         request, sp_q12, prev_q4, d_q27, i_q27 = _pid_step(
-            coef, j * _COEFS, cfg[4], cfg[5], lo, hi, sp_q12, prev_q4, d_q27, i_q27,
+            coef_j, cfg[4], cfg[5], lo, hi, sp_q12, prev_q4, d_q27, i_q27,
             sp_q4[k * n_sp + sp_col], y_q4)
         duty = _output(request, duty, hi, duty_slew)
         if record:
@@ -399,6 +411,109 @@ def _run(j, n, a, b, c, sp_q4, coef, cfg, rpm_out, meas_out, duty_out, table, x,
         _plant_step(a, b, x, xo, order, duty * _DUTY_LSB)
     if measure:
         _track_finish(acc, dt_s, table, j * _METRICS)
+
+
+@jit.kernel
+def _lockstep(a, b, c, sp_q4, coef, cfg, rpm_out, meas_out, duty_out, table, x, pending, rt):
+    """`_loop`'s runs, to the same bits, time-major: step k of every candidate, then k + 1.
+
+    Each candidate's state is a column of (part, candidate) arrays, and each part of the step
+    a loop over the candidates: LLVM vectorises those of the plant, the measurement and the
+    figures, and the PID steps of different candidates overlap.  2-D arrays, because numba's
+    negative-index check on ``v[r * n + j]`` hides from LLVM that ``j`` runs through memory in
+    order (on ``v[r, j]`` it falls on the loop-invariant ``r`` only).  ``x`` and ``pending``
+    are read for the start state (it is the same for every candidate) and left alone.
+    """
+    n = len(coef) // _COEFS
+    order = len(b)
+    steps, delay, lo, hi, pole, slew = cfg[0], cfg[1], cfg[2], cfg[3], cfg[4], cfg[5]
+    n_sp, duty_slew, start_q4, start_q27 = cfg[6], cfg[7], cfg[8], cfg[9]
+    step_rpm, dt_s, from_rpm = rt[0], rt[1], rt[2]
+    measure = step_rpm != from_rpm
+    step_size = step_rpm - from_rpm if measure else 1.0
+    record = len(duty_out) > 0
+    slots = delay + 1
+    kc = np.empty((_COEFS, n), dtype=np.int64)  # the coefficients, one row per kind
+    xs = np.empty((order, n))  # the plant states
+    xn = np.empty((order, n))  # the next ones
+    for j in range(n):
+        for i in range(_COEFS):
+            kc[i, j] = coef[j * _COEFS + i]
+        for m in range(order):
+            xs[m, j] = x[2 * j * order + m]
+    taken = np.full((slots, n), start_q4, dtype=np.int64)  # the ring buffer of `_run`
+    sp_q12 = np.full(n, start_q4 << SP_SHIFT, dtype=np.int64)
+    prev_q4 = np.full(n, start_q4, dtype=np.int64)
+    d_q27 = np.zeros(n, dtype=np.int64)
+    i_q27 = np.full(n, hi if start_q27 > hi else lo if start_q27 < lo else start_q27,
+                    dtype=np.int64)
+    duty = np.full(n, start_q27, dtype=np.int64)
+    setpoint = np.empty(n, dtype=np.int64)
+    rpm = np.empty(n)
+    u = np.empty(n)
+    acc = _track_start()
+    t10, t90, t_out, y_max = (np.full(n, acc[0]), np.full(n, acc[1]), np.full(n, acc[2]),
+                              np.full(n, acc[3]))
+    itae, iae, ise, itse, err = (np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n),
+                                 np.zeros(n))
+    duty_max, at_limit = np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64)
+    slot = 0
+    for k in range(steps):
+        for j in range(n):  # the plant's output: c x, summed as in `_run`
+            rpm[j] = 0.0 + c[0] * xs[0, j]
+        for m in range(1, order):
+            cm = c[m]
+            for j in range(n):
+                rpm[j] += cm * xs[m, j]
+        now = slot + delay if slot + delay < slots else slot + delay - slots
+        for j in range(n):  # measured now, used `delay` steps later
+            taken[now, j] = _quantise_q4(rpm[j] * RPM_ONE)
+        if n_sp == 1:
+            for j in range(n):
+                setpoint[j] = sp_q4[k]
+        else:
+            for j in range(n):
+                setpoint[j] = sp_q4[k * n_sp + j]
+        for j in range(n):
+            request, sp_q12[j], prev_q4[j], d_q27[j], i_q27[j] = _pid_step(
+                (kc[0, j], kc[1, j], kc[2, j], kc[3, j], kc[4, j], kc[5, j], kc[6, j],
+                 kc[7, j]), pole, slew, lo, hi, sp_q12[j], prev_q4[j], d_q27[j], i_q27[j],
+                setpoint[j], taken[slot, j])
+            duty[j] = _output(request, duty[j], hi, duty_slew)
+            u[j] = duty[j] * _DUTY_LSB
+        if measure:
+            t_s = k * dt_s
+            for j in range(n):
+                (t10[j], t90[j], t_out[j], y_max[j], itae[j], iae[j], ise[j], itse[j],
+                 duty_max[j], at_limit[j], err[j]) = _track(
+                    (t10[j], t90[j], t_out[j], y_max[j], itae[j], iae[j], ise[j], itse[j],
+                     duty_max[j], at_limit[j], err[j]),
+                    k, t_s, (taken[now, j] / RPM_ONE - from_rpm) / step_size, duty[j], lo, hi)
+        if record:
+            for j in range(n):
+                rpm_out[k * n + j] = rpm[j]
+                meas_out[k * n + j] = taken[slot, j]
+                duty_out[k * n + j] = duty[j]
+        for i in range(order):  # x <- A x + B u, summed as in `_plant_step`
+            ai = a[i * order]
+            for j in range(n):
+                xn[i, j] = 0.0 + ai * xs[0, j]
+            for m in range(1, order):
+                am = a[i * order + m]
+                for j in range(n):
+                    xn[i, j] += am * xs[m, j]
+            bi = b[i]
+            for j in range(n):
+                xn[i, j] += bi * u[j]
+        for i in range(order):
+            for j in range(n):
+                xs[i, j] = xn[i, j]
+        slot = slot + 1 if slot + 1 < slots else 0
+    if measure:
+        for j in range(n):
+            _track_finish((t10[j], t90[j], t_out[j], y_max[j], itae[j], iae[j], ise[j],
+                           itse[j], duty_max[j], at_limit[j], err[j]), dt_s, table,
+                          j * _METRICS)
 
 
 @jit.kernel
@@ -421,11 +536,13 @@ def _plant_step(a, b, x, xo, order, duty):
 
 
 @jit.kernel
-def _pid_step(coef, o, pole, slew, lo, hi, sp_q12, prev_q4, d_q27, i_q27, setpoint_q4, rpm_q4):
-    """`firmware.pid.Pid.step`, line for line, on the coefficients at ``coef[o:o+8]``.
+def _pid_step(coefs, pole, slew, lo, hi, sp_q12, prev_q4, d_q27, i_q27, setpoint_q4, rpm_q4):
+    """`firmware.pid.Pid.step`, line for line, on one candidate's ``coefs`` (a tuple of the
+    `_COEFS` integers, in `SwarmGains.packed` order).
 
     Returns ``(duty_q27, sp_q12, rpm_prev_q4, d_q27, i_q27)``: the output and the state.
     """
+    kp, ki_step, ki_shift, ki_round, kd_step, e_lim_p, e_lim_i, dy_lim = coefs
     rpm_q4 = RPM_MAX_Q4 if rpm_q4 > RPM_MAX_Q4 else -RPM_MAX_Q4 if (
         rpm_q4 < -RPM_MAX_Q4) else rpm_q4
     setpoint_q4 = RPM_MAX_Q4 if setpoint_q4 > RPM_MAX_Q4 else -RPM_MAX_Q4 if (
@@ -438,19 +555,19 @@ def _pid_step(coef, o, pole, slew, lo, hi, sp_q12, prev_q4, d_q27, i_q27, setpoi
     else:
         sp_q12 = target
     e = ((sp_q12 + _SP_ROUND) >> SP_SHIFT) - rpm_q4
-    lim = coef[o + 5]
-    p = coef[o] * (lim if e > lim else -lim if e < -lim else e)
+    lim = e_lim_p
+    p = kp * (lim if e > lim else -lim if e < -lim else e)
     dy = rpm_q4 - prev_q4
-    lim = coef[o + 7]
+    lim = dy_lim
     dy = lim if dy > lim else -lim if dy < -lim else dy
-    d = pole * (d_q27 >> POLE_Q) + ((pole * (d_q27 & _POLE_MASK)) >> POLE_Q) - coef[o + 4] * dy
+    d = pole * (d_q27 >> POLE_Q) + ((pole * (d_q27 & _POLE_MASK)) >> POLE_Q) - kd_step * dy
     d = TERM_MAX_Q27 if d > TERM_MAX_Q27 else -TERM_MAX_Q27 if d < -TERM_MAX_Q27 else d
     u = p + i_q27 + d
     sat = 1 if u > hi else -1 if u < lo else 0
     if not ((sat > 0 and e > 0) or (sat < 0 and e < 0)):
-        lim = coef[o + 6]
+        lim = e_lim_i
         ei = lim if e > lim else -lim if e < -lim else e
-        i = i_q27 + ((coef[o + 1] * ei + coef[o + 3]) >> coef[o + 2])
+        i = i_q27 + ((ki_step * ei + ki_round) >> ki_shift)
         i_q27 = hi if i > hi else lo if i < lo else i
     return (hi if sat > 0 else lo if sat < 0 else u), sp_q12, rpm_q4, d, i_q27
 

@@ -8,7 +8,7 @@ import pytest
 from fakeboard import FakeBoard  # tests/firmware
 from firmware.app import App, Config
 from firmware.fixedpoint import DUTY_ONE, RPM_MAX_Q4
-from host import closedloop, discrete
+from host import closedloop, discrete, jit
 from host.closedloop import LoopConfig
 
 PAPER_NUM = [8.86, 0.9537]
@@ -285,6 +285,59 @@ def test_kernel_as_plain_python_gives_the_compiled_results():
     assert np.array_equal(fast.duty_q27, slow.duty_q27)
     assert np.array_equal(fast.rpm, slow.rpm)
     assert fast.metrics.row(1) == slow.metrics.row(1)
+
+
+def _driver_outputs(kernel, plant, gains, sp, config, step_rpm, record, start):
+    n_sp = 1 if sp.ndim == 1 else sp.shape[1]
+    traces = sp.shape[0] * gains.size if record else 0
+    args = closedloop._kernel_args(plant, gains, sp, n_sp, config, step_rpm, traces, start)
+    kernel(*args)
+    return args[6:10]  # rpm, rpm_q4, duty_q27 traces and the figures' table
+
+
+@pytest.mark.parametrize("config", CONFIGS, ids=range(len(CONFIGS)))
+def test_lockstep_driver_gives_the_reference_loops_bits(config):
+    # simulate's compiled driver runs the step functions time-major; _loop runs them candidate
+    # by candidate (the plain-Python baseline): the same numbers, bit for bit, in every output.
+    rng = np.random.default_rng(40 + config.rate_hz)
+    lags = [[1.0 / rng.uniform(5, 60), 1.0] for _ in range(4)]
+    for order, n in ((1, 1), (2, 7), (3, 12), (4, 5)):  # the paper's order 3 has a zero
+        den = np.array([1.0])
+        for lag in lags[:order]:
+            den = np.polymul(den, lag)
+        num = np.polymul([0.05, 1.0] if order == 3 else [1.0], [rng.uniform(100, 800)])
+        plant = discrete.discretise(num, den, config.rate_hz)
+        dc_rpm = float(np.polyval(num, 0) / np.polyval(den, 0))
+        kp, ki, kd = _random_gains(rng, max(n, 3))
+        gains = closedloop.swarm_gains(kp[:n], ki[:n], kd[:n], config)
+        for start_rpm, sp, step_rpm, record in (
+                (0.0, closedloop.step_setpoint_q4(0.5 * dc_rpm, 2, config), 0.5 * dc_rpm, False),
+                (0.3 * dc_rpm, closedloop.step_setpoint_q4(0.5 * dc_rpm, 2, config),
+                 0.5 * dc_rpm, True),
+                (0.0, _random_setpoints(rng, 300, n), None, True)):
+            start = closedloop.operating_point(plant, config, start_rpm)
+            want = _driver_outputs(closedloop._loop, plant, gains, sp, config, step_rpm,
+                                   record, start)
+            got = _driver_outputs(closedloop._lockstep, plant, gains, sp, config, step_rpm,
+                                  record, start)
+            for w, g in zip(want, got, strict=True):
+                assert np.array_equal(w, g, equal_nan=True), (plant.order, n, start_rpm)
+            if record:
+                assert np.any(got[2] != got[2][0])  # the duty moved
+
+
+def test_lockstep_driver_is_valid_python_too():
+    config = CONFIGS[3]  # delay 3, slew
+    plant = discrete.discretise(PAPER_NUM, PAPER_DEN, config.rate_hz)
+    kp, ki, kd = _random_gains(np.random.default_rng(9), 3)
+    gains = closedloop.swarm_gains(kp, ki, kd, config)
+    sp = closedloop.step_setpoint_q4(1.0, 0.4, config)
+    start = closedloop.operating_point(plant, config, 0.0)
+    want = _driver_outputs(closedloop._loop, plant, gains, sp, config, 1.0, True, start)
+    got = _driver_outputs(jit.plain(closedloop._lockstep), plant, gains, sp, config, 1.0, True,
+                          start)
+    for w, g in zip(want, got, strict=True):
+        assert np.array_equal(w, g, equal_nan=True)
 
 
 def test_figures_measured_while_running_equal_those_of_the_recorded_run():
