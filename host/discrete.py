@@ -19,6 +19,7 @@ the filter pole ``a``; for the loop gain the sign of the measurement path is fol
 from __future__ import annotations
 
 import cmath
+import functools
 import math
 from dataclasses import dataclass
 
@@ -81,8 +82,12 @@ def frequency_grid(dt_s: float, points: int = _GRID_POINTS) -> np.ndarray:
 
 def plant_response(plant: DiscretePlant, w_rad_s: np.ndarray, delay_samples: int) -> np.ndarray:
     """``z**-delay G(z)`` at ``z = exp(j w dt)``."""
-    z = np.exp(1j * np.asarray(w_rad_s) * plant.dt_s)
-    return np.polyval(plant.num_z, z) / np.polyval(plant.den_z, z) * z ** (-delay_samples)
+    return _response(plant.num_z, plant.den_z, plant.dt_s, w_rad_s, delay_samples)
+
+
+def _response(num_z, den_z, dt_s, w_rad_s, delay_samples) -> np.ndarray:
+    z = np.exp(1j * np.asarray(w_rad_s) * dt_s)
+    return np.polyval(num_z, z) / np.polyval(den_z, z) * z ** (-delay_samples)
 
 
 @dataclass(frozen=True)
@@ -120,17 +125,51 @@ class Margins:
     stable: np.ndarray
 
 
-def closed_loop_stable(plant: DiscretePlant, ctl: ControllerTf, delay_samples: int) -> np.ndarray:
-    """True where every pole of the closed loop lies strictly inside |z| < 1 - 1e-9."""
-    # np.convolve, not np.polymul: the same product, without poly1d's cost on every call
+@dataclass(frozen=True)
+class _LoopParts:
+    """What the margins of every candidate share, for one plant, delay and filter pole.
+
+    ``g_p``, ``g_i``, ``g_d``: ``z**-delay G(z)`` times 1, 1/(z - 1) and (z - 1)/(z - a) on the
+    default grid, so that ``L = kp g_p + ki_dt g_i + b g_d``; ``char``: the closed loop's
+    characteristic polynomial as rows (highest power first) for 1, kp, ki_dt and b.
+    """
+
+    g_p: np.ndarray
+    g_i: np.ndarray
+    g_d: np.ndarray
+    char: np.ndarray
+
+
+def _loop_parts(plant: DiscretePlant, delay_samples: int, a: float) -> _LoopParts:
+    """`_LoopParts`, computed once per plant (by value), delay and pole: a tuning run scores
+    thousands of candidates on the same loop."""
+    num, den = (np.ascontiguousarray(p, dtype=float).tobytes()
+                for p in (plant.num_z, plant.den_z))
+    return _loop_parts_of(num, den, float(plant.dt_s), int(delay_samples), float(a))
+
+
+@functools.lru_cache(maxsize=16)
+def _loop_parts_of(num_z: bytes, den_z: bytes, dt_s: float, delay_samples: int,
+                   a: float) -> _LoopParts:
+    num, den = np.frombuffer(num_z), np.frombuffer(den_z)
+    w = frequency_grid(dt_s)
+    z = np.exp(1j * w * dt_s)
+    g = _response(num, den, dt_s, w, delay_samples)
+    # np.convolve, not np.polymul: the same product, without poly1d's cost
     p_int = np.array([1.0, -1.0])
-    p_filt = np.array([1.0, -ctl.a])
+    p_filt = np.array([1.0, -a])
     dc = np.convolve(p_int, p_filt)
     nc = [dc, np.r_[0.0, p_filt], np.convolve(p_int, p_int)]
-    q0 = np.convolve(np.convolve(dc, plant.den_z), np.r_[1.0, np.zeros(delay_samples)])
-    qs = [np.convolve(p, plant.num_z) for p in nc]
+    q0 = np.convolve(np.convolve(dc, den), np.r_[1.0, np.zeros(delay_samples)])
+    qs = [np.convolve(p, num) for p in nc]
     width = max(q0.size, *(q.size for q in qs))
-    pad = [np.r_[np.zeros(width - q.size), q] for q in (q0, *qs)]
+    char = np.array([np.r_[np.zeros(width - q.size), q] for q in (q0, *qs)])
+    return _LoopParts(g, g / (z - 1.0), g * (z - 1.0) / (z - a), char)
+
+
+def closed_loop_stable(plant: DiscretePlant, ctl: ControllerTf, delay_samples: int) -> np.ndarray:
+    """True where every pole of the closed loop lies strictly inside |z| < 1 - 1e-9."""
+    pad = _loop_parts(plant, delay_samples, ctl.a).char
     char = (pad[0][None, :] + ctl.kp[:, None] * pad[1] + ctl.ki_dt[:, None] * pad[2]
             + ctl.b[:, None] * pad[3])
     stable = np.zeros(char.shape[0], dtype=np.bool_)
@@ -145,6 +184,9 @@ def _schur_cohn(char, drop_one, stable):
     where ``drop_one``, the factor (z - 1) is divided out first (the pole z = 1 cancels)."""
     width = char.shape[1]
     p = np.empty(width)
+    scale = np.empty(width)
+    for i in range(width):
+        scale[i] = _RHO ** -i
     for j in range(char.shape[0]):
         deg = width - 1
         for i in range(width):
@@ -154,7 +196,7 @@ def _schur_cohn(char, drop_one, stable):
                 p[i] += p[i - 1]
             deg -= 1
         for i in range(deg + 1):  # |z| < rho  <=>  the roots of p(rho w) are in |w| < 1
-            p[i] *= _RHO ** -i
+            p[i] *= scale[i]
         stable[j] = _inside_unit_circle(p, deg)
 
 
@@ -177,15 +219,20 @@ def _inside_unit_circle(p, deg):
 
 def margins(plant: DiscretePlant, ctl: ControllerTf, delay_samples: int,
             w_rad_s: np.ndarray | None = None) -> Margins:
-    """Gain and phase margins of ``C(z) z**-delay G(z)`` for every candidate, from a grid."""
-    w = frequency_grid(plant.dt_s) if w_rad_s is None else w_rad_s
-    z = np.exp(1j * np.asarray(w) * plant.dt_s)
-    g = plant_response(plant, w, delay_samples)
+    """Gain and phase margins of ``C(z) z**-delay G(z)`` for every candidate, from a grid
+    (`frequency_grid` by default)."""
+    # L = kp g + ki_dt g/(z - 1) + b g (z - 1)/(z - a): three candidate-independent curves
+    if w_rad_s is None:
+        parts = _loop_parts(plant, delay_samples, ctl.a)
+        g_p, g_i, g_d = parts.g_p, parts.g_i, parts.g_d
+    else:
+        z = np.exp(1j * np.asarray(w_rad_s) * plant.dt_s)
+        g_p = plant_response(plant, w_rad_s, delay_samples)
+        g_i, g_d = g_p / (z - 1.0), g_p * (z - 1.0) / (z - ctl.a)
     n = ctl.kp.size
     gm, pm = np.empty(n), np.empty(n)
-    # L = kp g + ki_dt g/(z - 1) + b g (z - 1)/(z - a): three candidate-independent curves
-    _margins_kernel(g, g / (z - 1.0), g * (z - 1.0) / (z - ctl.a), np.asarray(ctl.kp, float),
-                    np.asarray(ctl.ki_dt, float), np.asarray(ctl.b, float), gm, pm)
+    _margins_kernel(g_p, g_i, g_d, np.asarray(ctl.kp, float), np.asarray(ctl.ki_dt, float),
+                    np.asarray(ctl.b, float), gm, pm)
     stable = closed_loop_stable(plant, ctl, delay_samples)
     return Margins(np.where(stable, gm, -np.inf), np.where(stable, pm, -np.inf), stable)
 
@@ -193,25 +240,45 @@ def margins(plant: DiscretePlant, ctl: ControllerTf, delay_samples: int,
 @jit.kernel
 def _margins_kernel(g_p, g_i, g_d, kp, ki_dt, b, gm_db, pm_deg):
     """Per candidate, the smallest margin over the grid's crossings, linearly interpolated
-    between samples: -180 deg (Im L changes sign where Re L < 0) and |L| = 1."""
+    between samples: -180 deg (Im L changes sign where Re L < 0) and |L| = 1.
+
+    The loop gain on the whole grid first, then where it may cross, then the crossings
+    themselves: the first two are loops over the grid that LLVM vectorises."""
+    points = len(g_p)
+    re, im, mag = np.empty(points), np.empty(points), np.empty(points)
+    near = np.empty(points, dtype=np.bool_)
     for j in range(len(kp)):
+        kp_j, ki_j, b_j = kp[j], ki_dt[j], b[j]
+        for k in range(points):
+            l1 = kp_j * g_p[k] + ki_j * g_i[k] + b_j * g_d[k]
+            re[k], im[k] = l1.real, l1.imag
+            mag[k] = l1.real * l1.real + l1.imag * l1.imag - 1.0  # |L|^2 - 1: no sqrt
+        near[0] = False
+        for k in range(1, points):
+            near[k] = ((im[k - 1] * im[k] <= 0.0 and im[k - 1] != im[k])
+                       or (mag[k - 1] * mag[k] <= 0.0 and mag[k - 1] != mag[k]))
         gm, pm = math.inf, math.inf
-        l0 = kp[j] * g_p[0] + ki_dt[j] * g_i[0] + b[j] * g_d[0]
-        for k in range(1, len(g_p)):
-            l1 = kp[j] * g_p[k] + ki_dt[j] * g_i[k] + b[j] * g_d[k]
-            if l0.imag * l1.imag <= 0.0 and l0.imag != l1.imag:
-                f = l0.imag / (l0.imag - l1.imag)
-                if l0.real + f * (l1.real - l0.real) < 0.0:
-                    gm = min(gm, -_db_between(l0, l1, f))
-            m0 = l0.real * l0.real + l0.imag * l0.imag - 1.0  # |L|^2 - 1: no sqrt per sample
-            m1 = l1.real * l1.real + l1.imag * l1.imag - 1.0
-            if m0 * m1 <= 0.0 and m0 != m1:
-                db0, db1 = _db(l0), _db(l1)
-                f = db0 / (db0 - db1)
-                at = math.degrees(cmath.phase(l0) + f * cmath.phase(l1 / l0)) + 180.0
-                pm = min(pm, at - 360.0 * math.floor(at / 360.0 + 0.5))
-            l0 = l1
+        for k in range(1, points):
+            if near[k]:
+                gm, pm = _crossing(complex(re[k - 1], im[k - 1]), complex(re[k], im[k]),
+                                   mag[k - 1], mag[k], gm, pm)
         gm_db[j], pm_deg[j] = gm, pm
+
+
+@jit.kernel
+def _crossing(l0, l1, m0, m1, gm, pm):
+    """The margins so far, ``gm`` and ``pm``, lowered by what lies between the samples ``l0``
+    and ``l1`` of the loop gain (``m0``, ``m1``: their |L|^2 - 1)."""
+    if l0.imag * l1.imag <= 0.0 and l0.imag != l1.imag:
+        f = l0.imag / (l0.imag - l1.imag)
+        if l0.real + f * (l1.real - l0.real) < 0.0:
+            gm = min(gm, -_db_between(l0, l1, f))
+    if m0 * m1 <= 0.0 and m0 != m1:
+        db0, db1 = _db(l0), _db(l1)
+        f = db0 / (db0 - db1)
+        at = math.degrees(cmath.phase(l0) + f * cmath.phase(l1 / l0)) + 180.0
+        pm = min(pm, at - 360.0 * math.floor(at / 360.0 + 0.5))
+    return gm, pm
 
 
 @jit.kernel

@@ -243,6 +243,33 @@ def test_margins_match_python_control_on_the_discrete_loop():
     assert ours.stable.all()
 
 
+def test_margins_on_the_shared_parts_equal_those_computed_afresh():
+    # margins() keeps the candidate-independent curves and polynomials per plant (by value),
+    # delay and pole; an explicit grid computes them afresh, and plain Python runs the kernel
+    config = LoopConfig()
+    rng = np.random.default_rng(12)
+    q = np.rint(rng.uniform(0, 1, (40, 3)) * [0.05, 2.0, 0.004] * 2**23).astype(np.int64)
+    ctl = closedloop.swarm_gains(q[:, 0], q[:, 1], q[:, 2], config).controller_tf()
+    for num, den in (([400.0], np.polymul([0.5, 1], [0.05, 1])), (PAPER_NUM, PAPER_DEN)):
+        for delay in (0, 1, 3):
+            plant = discrete.discretise(num, den, config.rate_hz)
+            shared = discrete.margins(plant, ctl, delay)
+            again = discrete.margins(discrete.discretise(num, den, config.rate_hz), ctl, delay)
+            afresh = discrete.margins(plant, ctl, delay, discrete.frequency_grid(plant.dt_s))
+            for m in (again, afresh):
+                for f in ("gain_margin_db", "phase_margin_deg", "stable"):
+                    assert np.array_equal(getattr(m, f), getattr(shared, f)), (delay, f)
+            assert 5 < shared.stable.sum() < 40 and np.isfinite(shared.gain_margin_db).any()
+    gm, pm = np.empty(3), np.empty(3)
+    g = discrete.plant_response(plant, discrete.frequency_grid(plant.dt_s), 1)
+    parts = [g, g * 0.5, g * 0.25]
+    discrete._margins_kernel(*parts, ctl.kp[:3], ctl.ki_dt[:3], ctl.b[:3], gm, pm)
+    gm_py, pm_py = np.empty(3), np.empty(3)
+    jit.plain(discrete._margins_kernel)(*parts, ctl.kp[:3], ctl.ki_dt[:3], ctl.b[:3], gm_py,
+                                        pm_py)
+    assert np.array_equal(gm, gm_py) and np.array_equal(pm, pm_py)
+
+
 def test_paper_open_loop_numbers():
     g = control.tf(PAPER_NUM, PAPER_DEN)
     info = control.step_info(g)
