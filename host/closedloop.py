@@ -158,11 +158,12 @@ def swarm_gains(kp_q23, ki_q23, kd_q23, config: LoopConfig) -> SwarmGains:
 
     Raises ValueError (from the firmware) for a gain set the board would refuse.
     """
-    kp_q23, ki_q23, kd_q23 = (np.atleast_1d(np.asarray(g, dtype=np.int64))
-                              for g in (kp_q23, ki_q23, kd_q23))
-    rows = [step_coefficients(int(p), int(i), int(d), config.rate_hz, config.d_filter_hz)
+    kp_q23, ki_q23, kd_q23 = (np.atleast_1d(np.asarray(g, dtype=np.int64)).tolist()
+                              for g in (kp_q23, ki_q23, kd_q23))  # Python ints: faster here
+    rate_hz, d_filter_hz = config.rate_hz, config.d_filter_hz
+    rows = [step_coefficients(p, i, d, rate_hz, d_filter_hz)
             for p, i, d in zip(kp_q23, ki_q23, kd_q23, strict=True)]
-    cols = [np.array(c, dtype=np.int64) for c in zip(*rows, strict=True)]
+    cols = np.array(rows, dtype=np.int64).reshape(len(rows), 12).T.copy()
     return SwarmGains(*cols[:7], pole_q14=int(cols[7][0]), kd_step=cols[8], e_lim_p=cols[9],
                       e_lim_i=cols[10], dy_lim=cols[11])
 
