@@ -8,7 +8,8 @@
 * (a) the same closed loop and step figures candidate by candidate as plain Python: the
   reference driver `closedloop._loop` run without numba (`closedloop.simulate(...,
   compiled=False)`; the compiled run's `_lockstep` runs the same step functions time-major, to
-  the same bits), on a few candidates, extrapolated per evaluation (the margins left out);
+  the same bits), on a few candidates, extrapolated per evaluation (median of 3 runs; the
+  margins left out);
 * (b) python-control's step_response per candidate for the ideal continuous PID;
 * best cost at 2 550 evaluations, median over 5 seeds, on the motor above and on the paper's
   plant (output read as 100 rpm per unit, so that rpm_q4 resolves it): ours against scipy's
@@ -30,6 +31,7 @@ from host import closedloop, discrete, firefly, tuning
 
 SEEDS = range(5)
 WARM_RUNS = 5
+PLAIN_RUNS = 3
 OPT_DIR = "/tmp/bench-opt"
 MOTOR = ([400.0], np.polymul([0.5, 1.0], [0.05, 1.0]), 200.0)
 PAPER = ([886.0, 95.37], [1.0, 1.069, 5.199, 0.5215], 0.5 * 95.37 / 0.5215)  # x100 rpm
@@ -153,7 +155,8 @@ def _timing(problem: tuning.Problem, settings: firefly.Settings) -> dict:
 
     rng = np.random.default_rng(1)
     sample = tuning.default_bounds(problem).to_gains(rng.random((4, 3)))
-    plain_s = _plain_python_s(problem, tuning.quantise(sample))
+    plain_runs = [_plain_python_s(problem, tuning.quantise(sample)) for _ in range(PLAIN_RUNS)]
+    plain_s = statistics.median(plain_runs)
     t0 = time.perf_counter()
     for row in sample:
         _python_control_itae(problem, row)
@@ -166,6 +169,7 @@ def _timing(problem: tuning.Problem, settings: firefly.Settings) -> dict:
         "numba_cache_hits": _cache_hits(),
         "firefly_per_eval_us": round(per_eval_s * 1e6, 1),
         "plain_python_loop_per_eval_ms": round(plain_s * 1e3, 2),
+        "plain_python_loop_per_eval_runs_ms": [round(r * 1e3, 2) for r in plain_runs],
         "plain_python_2550_evals_extrapolated_s": round(plain_s * 2550, 2),
         "speedup_over_plain_python_x": round(plain_s / per_eval_s, 1),
         "python_control_per_eval_ms": round(control_s * 1e3, 2),
