@@ -29,10 +29,10 @@ them over candidates and time, on the same arguments (`_kernel_args`) and to the
 * `_loop`, candidate by candidate, each over the whole horizon: the reference, and as plain
   Python the benchmark's baseline (`simulate(..., compiled=False)`);
 * `_lockstep`, compiled (`simulate`'s default): step k of every candidate, then step k + 1, each
-  part of the step a loop across the candidates over arrays of their states, which LLVM
-  vectorises (the plant, the measurement, the figures) and whose PID steps, independent of one
-  another, overlap in the processor; a 50-candidate, 2 000-step swarm takes ~0.8 ms (`_loop`
-  compiled: ~2.8 ms, one candidate's long chain of dependent operations after the other).
+  part of the step (measurement, PID and output, figures, plant) a loop across the candidates
+  over arrays of their states, which LLVM vectorises, four candidates at a time; the plant's
+  sums are written out there in `_plant_step`'s order.  A 50-candidate, 2 000-step swarm takes
+  ~0.65 ms (`_loop` compiled: ~2.8 ms, each step waiting on the one before).
 
 A run from an operating point R0 (`OperatingPoint`) starts as the board is after holding R0 for
 long: the plant at the equilibrium of the duty u0 = R0 / DC gain, every pending measurement at
@@ -306,7 +306,7 @@ def simulate(plant: DiscretePlant, gains: SwarmGains, setpoint_q4, config: LoopC
         Keep the (T, N) traces; False saves their memory when only the metrics are wanted.
     compiled : bool
         False runs the reference `_loop` as plain Python, candidate by candidate (the same
-        results; for tests and the benchmark's baseline).
+        results; for tests and the benchmark's baseline), as True does without numba.
     start : OperatingPoint, optional
         The steady state the run starts in (`operating_point`); None: at rest.
     """
@@ -324,9 +324,9 @@ def simulate(plant: DiscretePlant, gains: SwarmGains, setpoint_q4, config: LoopC
         raise ValueError("setpoint_q4 must have shape (T,) or (T, N)")
     traces = steps * n if record else 0
     args = _kernel_args(plant, gains, sp, n_sp, config, step_rpm, traces, start)
-    if compiled:
+    if compiled and jit.COMPILED:
         _lockstep(*args)
-    else:
+    else:  # in plain Python, candidate by candidate on Python numbers is the fastest
         args = [a.tolist() for a in args]  # Python ints and floats, not numpy scalars
         jit.plain(_loop)(*args)
     rpm, meas, duty, table = (np.asarray(a) for a in args[6:10])
