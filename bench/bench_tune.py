@@ -12,7 +12,8 @@
   margins left out);
 * (b) python-control's step_response per candidate for the ideal continuous PID;
 * best cost at 2 550 evaluations, median over 5 seeds, on the motor above and on the paper's
-  plant (output read as 100 rpm per unit, so that rpm_q4 resolves it): ours against scipy's
+  plant (output read as 100 rpm per unit, so that rpm_q4 resolves it): ours (and ours with
+  ``fa_ndim.m``'s moves, ``Settings(reference=True)``, alpha damped to 0.1) against scipy's
   differential_evolution, NiaPy's FireflyAlgorithm and mealpy's OriginalFFA (from
   /tmp/bench-opt when installed there: ``pip install --target /tmp/bench-opt niapy mealpy``;
   never package dependencies), all on the same normalised [0, 1]^3 space and cost.
@@ -20,6 +21,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import statistics
 import sys
 import time
@@ -133,8 +135,9 @@ def _others() -> dict:
 
 def _quality(tag: str, problem: tuning.Problem, settings: firefly.Settings) -> dict:
     bounds = tuning.default_bounds(problem)
-    costs = {"firefly": [tuning.tune_firefly(problem, settings=settings, seed=s).cost
-                         for s in SEEDS]}
+    reference = dataclasses.replace(settings, reference=True, alpha_final_fraction=0.1)
+    costs = {name: [tuning.tune_firefly(problem, settings=run, seed=s).cost for s in SEEDS]
+             for name, run in (("firefly", settings), ("firefly_fa_ndim_moves", reference))}
     for name, fn in _others().items():
         costs[name] = [fn(problem, bounds, s) for s in SEEDS]
     return {f"{tag}_{name}_median_cost_{len(SEEDS)}_seeds": round(statistics.median(c), 6)
@@ -197,7 +200,7 @@ def raw_units_last_improvement(seed: int = 0) -> int:
     bounds = firefly.Bounds(lo, hi, np.zeros(3, bool))  # linear: no log scaling
     span2 = float(np.mean((hi - lo) ** 2))
     # gamma 0.5 in gain units is gamma * span^2 in the unit space (r_raw^2 = span^2 r_unit^2)
-    settings = firefly.Settings(gamma=0.5 * span2, alpha_final_fraction=1.0)
+    settings = firefly.Settings(gamma=0.5 * span2, alpha_final_fraction=1.0, reference=True)
     return firefly.minimise(lambda g: tuning.evaluate(problem, g).cost, bounds, settings,
                             seed).last_improvement
 

@@ -6,14 +6,25 @@ gain units gamma = 0.5 makes attraction vanish beyond ~2 units and alpha = 0.5 o
 makes every move a random jump across the box.  So each gain is mapped to [0, 1] -- on a log
 scale where its bounds span more than a decade -- and the algorithm runs there.
 
-As in Yang's reference implementation (``fa_ndim.m``): the swarm is evaluated once per
-generation (50 + 50 x 50 = 2 550 evaluations at the defaults), sorted by brightness, and each
-firefly moves towards every brighter one of the generation's start positions,
-``x_i += beta0 exp(-gamma r^2) (x_j - x_i) + alpha (rand - 1/2)``.  Alpha is damped every
-generation by ``theta = f ** (1 / generations)``, so it ends at ``f`` (default 0.1) of its
-start: a wide search first, a finer one at the end.  Yang's ``alpha_new`` uses
-``f = 1e-4 / 0.9``; that freezes the swarm by mid-run on the tuning problem, f = 0.1 did
-better over seeds (docs/tuning.md).
+As in Yang's reference implementation (``fa_ndim.m``) the swarm is evaluated once per
+generation (50 + 50 x 50 = 2 550 evaluations at the defaults) and sorted by brightness, and
+each firefly is attracted by every brighter one, ``x_i += beta0 exp(-gamma r^2) (x_j - x_i)``.
+Three choices differ from ``fa_ndim.m``, each from Yang's own description of the algorithm
+(``Settings.reference`` restores the file's moves, for comparison):
+
+* the moves are sequential: firefly i moves towards where j is now, after j's own moves this
+  generation (``fa_ndim.m`` uses the generation's start positions), so the swarm follows its
+  brighter members instead of where they were;
+* the random step ``alpha_t eps_i`` is taken once per firefly and generation, with eps_i
+  uniform in [-1, 1]^d, as in the update x_i(t+1) = x_i(t) + attraction + alpha_t eps_i
+  (``fa_ndim.m`` adds ``alpha (rand - 1/2)`` inside the pairwise loop, so the dimmest firefly
+  takes 49 random kicks a generation: a restart rather than a search);
+* the brightest, which nothing attracts, "moves randomly": a step of ``alpha_t / 20`` at most
+  per gain, kept only if it is not dimmer (its evaluation is one of the generation's 50).
+
+Alpha is damped every generation, ``alpha_t = alpha f ** (t / generations)``, so it ends at
+``f`` (default 0.003) of its start: a wide search first, a fine one at the end (Yang's
+``alpha_new`` damps to ``1e-4 / 0.9``).  docs/tuning.md has the measurements behind each choice.
 """
 
 from __future__ import annotations
@@ -32,8 +43,9 @@ class Settings:
     """Firefly parameters (the paper's Table 1 by default); ``alpha`` as a fraction of [0, 1].
 
     ``alpha_final_fraction``: alpha is damped geometrically to this fraction of its start over
-    the generations (1: no damping; Yang's reference ``alpha_new`` uses 1e-4/0.9, which on
-    the tuning problem stops the search too early -- measured in docs/tuning.md).
+    the generations (1: no damping).  ``reference``: the moves of Yang's ``fa_ndim.m`` as
+    written (start positions, a random kick per pairwise move, the brightest still), with
+    its ``alpha (rand - 1/2)``; see the module docstring.
     """
 
     n_fireflies: int = 50
@@ -41,7 +53,8 @@ class Settings:
     alpha: float = 0.5
     beta0: float = 0.5
     gamma: float = 0.5
-    alpha_final_fraction: float = 0.1
+    alpha_final_fraction: float = 0.003
+    reference: bool = False
 
     @property
     def evaluations(self) -> int:
@@ -117,10 +130,17 @@ def minimise(cost: Callable[[np.ndarray], np.ndarray], bounds: Bounds,
     for gen in range(1, settings.generations + 1):
         order = np.argsort(costs, kind="stable")
         x, costs = np.ascontiguousarray(x[order]), np.ascontiguousarray(costs[order])
-        jitter = rng.random((n, n, dims)) - 0.5
         alpha = settings.alpha * settings.alpha_final_fraction ** (gen / settings.generations)
-        _move(x, costs, alpha, settings.beta0, settings.gamma, jitter)
+        if settings.reference:
+            _move_reference(x, costs, alpha, settings.beta0, settings.gamma,
+                            rng.random((n, n, dims)) - 0.5)
+        else:
+            brightest, brightest_cost = x[0].copy(), costs[0]
+            _move(x, costs, alpha, settings.beta0, settings.gamma,
+                  2.0 * rng.random((n, dims)) - 1.0)
         costs = _evaluate(cost, bounds, x)
+        if not settings.reference and costs[0] > brightest_cost:  # its walk failed: undo
+            x[0], costs[0] = brightest, brightest_cost
         k = int(np.argmin(costs))
         if costs[k] < best_c:
             best_x, best_c, last = x[k].copy(), float(costs[k]), gen
@@ -136,10 +156,35 @@ def _evaluate(cost, bounds: Bounds, x: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(c), c, np.inf)
 
 
+_BRIGHTEST_STEP = 1.0 / 20.0  # the brightest's random step, as a fraction of alpha_t
+
+
 @jit.kernel
-def _move(x, costs, alpha, beta0, gamma, jitter):
-    """One generation of Yang's ``ffa_move`` in place, on a swarm sorted by cost: each firefly
-    moves towards every brighter one's start position,
+def _move(x, costs, alpha, beta0, gamma, eps):
+    """One generation's moves in place, on a swarm sorted by cost (see the module docstring):
+    each firefly towards every brighter one where that one is now, then one random step
+    ``alpha eps_i`` for each that moved; the brightest a step of ``alpha eps_0 / 20``; then
+    clipped into [0, 1]."""
+    n, dims = x.shape
+    for j in range(n):
+        for i in range(j + 1, n):
+            if costs[i] > costs[j]:
+                r2 = 0.0
+                for m in range(dims):
+                    r2 += (x[i, m] - x[j, m]) ** 2
+                beta = beta0 * math.exp(-gamma * r2)
+                for m in range(dims):
+                    x[i, m] += beta * (x[j, m] - x[i, m])
+    for i in range(n):
+        scale = alpha if costs[i] > costs[0] else alpha * _BRIGHTEST_STEP if i == 0 else 0.0
+        for m in range(dims):
+            x[i, m] = min(max(x[i, m] + scale * eps[i, m], 0.0), 1.0)
+
+
+@jit.kernel
+def _move_reference(x, costs, alpha, beta0, gamma, jitter):
+    """One generation of ``fa_ndim.m``'s ``ffa_move`` in place, on a swarm sorted by cost:
+    each firefly moves towards every brighter one's start position,
     ``x_i += beta0 exp(-gamma r^2) (x_j - x_i) + alpha (rand - 1/2)``; then clipped into
     [0, 1]."""
     n, dims = x.shape

@@ -51,6 +51,47 @@ def test_progress_is_reported_every_generation():
     assert seen == [(k, 5) for k in range(1, 6)]
 
 
+def _attract(x, i, j, beta0, gamma):
+    return x[i] + beta0 * np.exp(-gamma * np.sum((x[i] - x[j]) ** 2)) * (x[j] - x[i])
+
+
+def test_moves_are_the_documented_update():
+    rng = np.random.default_rng(2)
+    x0 = rng.random((6, 2))
+    costs = np.array([0.0, 0.0, 1.0, 2.0, 2.0, 3.0])  # sorted, with ties
+    eps = 2.0 * rng.random((6, 2)) - 1.0
+    want = x0.copy()
+    for j in range(6):  # sequential: towards where j is now
+        for i in range(6):
+            if costs[i] > costs[j]:
+                want[i] = _attract(want, i, j, 0.5, 0.5)
+    want[2:] += 0.1 * eps[2:]  # one random step for each that moved
+    want[0] += 0.1 / 20 * eps[0]  # the brightest's small walk; its tie (1) stays put
+    got = x0.copy()
+    firefly._move(got, costs, 0.1, 0.5, 0.5, eps)
+    assert np.allclose(got, np.clip(want, 0.0, 1.0), rtol=0, atol=1e-15)
+
+    jitter = rng.random((6, 6, 2)) - 0.5  # fa_ndim.m: start positions, a kick per move
+    want = x0.copy()
+    for j in range(6):
+        for i in range(6):
+            if costs[i] > costs[j]:
+                beta = 0.5 * np.exp(-0.5 * np.sum((want[i] - x0[j]) ** 2))
+                want[i] += beta * (x0[j] - want[i]) + 0.1 * jitter[j, i]
+    got = x0.copy()
+    firefly._move_reference(got, costs, 0.1, 0.5, 0.5, jitter)
+    assert np.allclose(got, np.clip(want, 0.0, 1.0), rtol=0, atol=1e-15)
+
+
+def test_sequential_moves_beat_fa_ndims_on_the_board_loop():
+    problem = _problem()
+    fa_ndim = firefly.Settings(reference=True, alpha_final_fraction=0.1)
+    ours = [tuning.tune_firefly(problem, seed=s).cost for s in range(3)]
+    theirs = [tuning.tune_firefly(problem, settings=fa_ndim, seed=s).cost for s in range(3)]
+    assert np.median(ours) < np.median(theirs)
+    assert max(ours) < 1.002 * min(ours)  # every seed in the same basin
+
+
 def test_firefly_beats_ziegler_nichols_on_the_fixed_point_loop():
     problem = _problem()
     best = tuning.tune_firefly(problem, seed=0)  # the paper's Table 1 settings
