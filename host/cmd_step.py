@@ -1,8 +1,9 @@
 """``host step PORT --rpm 250 [--from-rpm 200]``: a closed-loop step on the board, measured.
 
 From standstill (setpoint 0, then the motor still for ``--settle-s``), or with ``--from-rpm R0``
-from the loop holding R0 (setpoint R0, then the speed steady for ``--settle-s``), the setpoint
-steps to ``--rpm``; the capture engine of `host capture` records a little before the step and
+from the loop holding R0 (setpoint R0, then the speed steady for ``--settle-s``: inside its band,
+its mean within ``--steady-rpm`` of R0 and not drifting, `host.settle`), the setpoint steps to
+``--rpm``; the capture engine of `host capture` records a little before the step and
 ``--seconds`` of board time after it; the setpoint goes back to 0 whatever happens.  The figures
 are `host.closedloop`'s, the same the tuner predicts with (``host tune --from-rpm``), computed on
 the measured speed from the step on, relative to R0.
@@ -26,7 +27,14 @@ from host.runlog import RunLog, read_run
 STANDSTILL_BAND_RPM = 1.0
 STANDSTILL_TIMEOUT_S = 30.0  # a hub coasting down from speed with a rider takes a while
 STEADY_BAND_RPM = 2.0  # at least; 1 % of R0 above 200 rpm (host excite's band)
-STEADY_TIMEOUT_S = 30.0
+# The tuner starts the step in steady state, and an ITAE over T seconds counts a residual offset
+# c (a fraction of the step) as about c T^2 / 2: 0.3 % of a 10 rpm step is 0.006 over 2 s, a
+# fifth of a good tuning's ITAE there.  So the mean must hold R0 to 0.1 % of the step (an
+# integral loop's mean reading converges to the setpoint exactly; noise widens it, host.settle).
+STEADY_OF_STEP = 1e-3
+STEADY_WINDOW_MAX_S = 5.0  # at R0: the window is as long as the step is measured, up to this
+STANDSTILL_WINDOW_S = 1.0
+STEADY_TIMEOUT_S = 60.0  # a slow loop (the paper's plant) needs ~10-30 s of board time
 RPM_MAX = RPM_MAX_Q4 / RPM_ONE
 PRE_STEP_S = 0.1  # standstill or R0 recorded before the step: the log shows where it starts
 
@@ -147,14 +155,24 @@ def _print_table(port: str, figures: dict) -> None:
               show_default=True, help="Hold this speed until steady, then step (0: from rest).")
 @click.option("--seconds", type=click.FloatRange(0, 600, min_open=True), default=8.0,
               show_default=True, help="Board time recorded after the step.")
-@click.option("--settle-s", type=click.FloatRange(0.05, 60), default=1.0, show_default=True,
-              help="How long the motor must stand still (or hold --from-rpm) before the step.")
+@click.option("--settle-s", type=click.FloatRange(0.05, 60), default=None,
+              help=f"How long the motor must stand still (default {STANDSTILL_WINDOW_S:g} s), or "
+                   "hold --from-rpm without drifting (default: --seconds, 1 to "
+                   f"{STEADY_WINDOW_MAX_S:g} s), before the step.")
+@click.option("--steady-rpm", type=float, default=None,
+              help="With --from-rpm: how close the mean speed must hold it, and how little it "
+                   f"may drift, before the step (default {STEADY_OF_STEP:.1%} of the step; "
+                   "widened to the speed's own noise).")
+@click.option("--settle-timeout-s", type=float, default=None,
+              help=f"Give up waiting after this long (default {STANDSTILL_TIMEOUT_S:g} s for "
+                   f"standstill, {STEADY_TIMEOUT_S:g} s at --from-rpm).")
 @click.option("-o", "--output", default="step.csv", show_default=True, help="Run log to write.")
 @click.option("--plot", "plot_path", default=None, help="Also draw the response (png, svg, pdf).")
 @click.option("--json", "as_json", is_flag=True, help="Print the figures as JSON on stdout.")
 @click.option("--baud", default=115200, show_default=True, help="Line rate (ignored by USB CDC).")
-def command(port: str, rpm: float, from_rpm: float, seconds: float, settle_s: float,
-            output: str, plot_path: str | None, as_json: bool, baud: int) -> None:
+def command(port: str, rpm: float, from_rpm: float, seconds: float, settle_s: float | None,
+            steady_rpm: float | None, settle_timeout_s: float | None, output: str,
+            plot_path: str | None, as_json: bool, baud: int) -> None:
     """Step the speed setpoint from standstill (or --from-rpm) to --rpm on the board at PORT
     and measure it.
 
@@ -162,13 +180,23 @@ def command(port: str, rpm: float, from_rpm: float, seconds: float, settle_s: fl
     the step, over the recorded horizon); the setpoint is 0 again afterwards.
     """
     from_rpm = round(from_rpm * RPM_ONE) / RPM_ONE  # the setpoint the board holds
+    if steady_rpm is None:
+        steady_rpm = STEADY_OF_STEP * abs(rpm - from_rpm)
+    elif not (math.isfinite(steady_rpm) and steady_rpm > 0):
+        raise HostError(f"--steady-rpm {steady_rpm:g} must be a positive speed (rpm)")
+    if settle_s is None:
+        settle_s = (STANDSTILL_WINDOW_S if from_rpm == 0
+                    else min(max(seconds, STANDSTILL_WINDOW_S), STEADY_WINDOW_MAX_S))
+    if settle_timeout_s is not None and not (math.isfinite(settle_timeout_s)
+                                             and 0.1 <= settle_timeout_s <= 3600):
+        raise HostError(f"--settle-timeout-s {settle_timeout_s:g} must be 0.1 .. 3600 s")
     if abs(rpm - from_rpm) < 0.5 / RPM_ONE:
         raise HostError(f"--rpm {rpm:g} and --from-rpm {from_rpm:g} are the same: no step")
     with linkmod.Link(port, baud) as lnk:
         info = linkmod.hello(lnk)
         failed = True
         try:
-            _start(lnk, info, from_rpm, settle_s)
+            _start(lnk, info, from_rpm, settle_s, steady_rpm, settle_timeout_s)
             summary, code = capture.record(
                 lnk, info, output, None, extra_meta={"test": "step", "step_rpm": rpm,
                                                      "step_from_rpm": from_rpm,
@@ -193,13 +221,16 @@ def command(port: str, rpm: float, from_rpm: float, seconds: float, settle_s: fl
     capture.check_losses(summary)
 
 
-def _start(lnk: linkmod.Link, info: linkmod.BoardInfo, from_rpm: float, settle_s: float) -> None:
-    """Standstill, or the loop steady at ``from_rpm`` (mean within the band of it)."""
+def _start(lnk: linkmod.Link, info: linkmod.BoardInfo, from_rpm: float, settle_s: float,
+           steady_rpm: float, timeout_s: float | None) -> None:
+    """Standstill, or the loop steady at ``from_rpm``: inside the band, the mean within
+    ``steady_rpm`` of it and not drifting."""
     settle.set_setpoint(lnk, from_rpm)
     if from_rpm == 0:
-        settle.wait_steady(lnk, info, "the motor did not come to a standstill",
-                           settle_s, STANDSTILL_BAND_RPM, STANDSTILL_TIMEOUT_S, near_rpm=0)
+        settle.wait_steady(lnk, info, "the motor did not come to a standstill", settle_s,
+                           STANDSTILL_BAND_RPM, timeout_s or STANDSTILL_TIMEOUT_S, near_rpm=0)
         return
     band = max(STEADY_BAND_RPM, 0.01 * from_rpm)
     settle.wait_steady(lnk, info, f"the speed did not settle at {from_rpm:g} rpm", settle_s,
-                       band, STEADY_TIMEOUT_S, near_rpm=from_rpm)
+                       band, timeout_s or STEADY_TIMEOUT_S, near_rpm=from_rpm,
+                       near_tol_rpm=steady_rpm, drift_rpm=steady_rpm)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import math
 
+from firmware import protocol as p
 from host.runlog import read_run
 from tests.hosttools import host, one_line_error, run
 from tests.peer import Peer
@@ -91,8 +92,10 @@ def test_step_from_an_operating_point_measures_the_change(tmp_path):
     r0, r1 = 100.0, 200.0  # 2 % of the step (2 rpm) holds the peer's shortfall
     with Peer(rate_hz=RATE_HZ) as peer:
         peer.setpoint_q4 = 0  # from rest: the command brings it to R0 and waits there
+        # the peer has no integral action: it holds R0 19/16 rpm short, so the mean's
+        # tolerance (default 1/32 rpm) is widened to let it start
         r = run("step", peer.path, "--from-rpm", str(r0), "--rpm", str(r1), "--seconds", "1",
-                "--settle-s", "0.2", "-o", out, "--json")
+                "--settle-s", "0.2", "--steady-rpm", "1.25", "-o", out, "--json")
         assert peer.setpoint_q4 == 0 and peer.stream_mode == 0
     assert r.returncode == 0, r.stderr
     f = json.loads(r.stdout)
@@ -124,3 +127,55 @@ def test_no_steady_speed_at_the_start_is_an_error(tmp_path, monkeypatch):
     one_line_error(r, "did not settle at 100 rpm")
     one_line_error(run("step", "/dev/null", "--from-rpm", "100", "--rpm", "100", "-o",
                        str(tmp_path / "s.csv")), "no step")
+
+
+def test_from_rpm_waits_for_the_mean_at_r0_and_says_why_it_gave_up(tmp_path, monkeypatch):
+    # The peer holds R0 19/16 rpm short: inside the band, but not steady at R0 to the default
+    # 0.1 % of the step (0.1 rpm of 100): the wait ends in one line naming what it missed.
+    monkeypatch.setattr("host.cmd_step.STEADY_TIMEOUT_S", 1.0)
+    out = tmp_path / "step.csv"
+    out.write_text("precious\n")
+    with Peer(rate_hz=RATE_HZ) as peer:
+        r = run("step", peer.path, "--from-rpm", "100", "--rpm", "200", "--settle-s", "0.2",
+                "-o", str(out))
+        assert peer.setpoint_q4 == 0 and peer.stream_mode == 0
+    one_line_error(r, "did not settle at 100 rpm", "-1.1875 from 100", "tolerance 0.1")
+    assert out.read_text() == "precious\n"
+
+
+def test_the_wait_at_r0_is_as_long_as_the_step_and_its_tolerance_a_fraction_of_it(monkeypatch):
+    from host.errors import HostError
+
+    calls = []
+
+    def record(lnk, info, what, window_s, band_rpm, timeout_s, **kw):
+        calls.append((window_s, band_rpm, timeout_s, kw))
+        raise HostError("recorded")
+
+    monkeypatch.setattr("host.settle.wait_steady", record)
+    with Peer(rate_hz=RATE_HZ) as peer:
+        for seconds in ("2", "8", "0.5"):
+            run("step", peer.path, "--from-rpm", "200", "--rpm", "210", "--seconds", seconds)
+        run("step", peer.path, "--from-rpm", "200", "--rpm", "240", "--settle-s", "3",
+            "--settle-timeout-s", "9")
+        run("step", peer.path, "--from-rpm", "200", "--rpm", "240", "--steady-rpm", "0.5")
+        run("step", peer.path, "--rpm", "240")
+    tight = {"near_rpm": 200.0, "near_tol_rpm": 0.01, "drift_rpm": 0.01}
+    assert [c[0] for c in calls[:3]] == [2.0, 5.0, 1.0]  # --seconds, within 1..5 s
+    assert calls[0][1:] == (2.0, 60.0, tight)
+    assert calls[3][:3] == (3.0, 2.0, 9.0) and calls[3][3]["near_tol_rpm"] == 0.04
+    assert calls[4][3]["near_tol_rpm"] == calls[4][3]["drift_rpm"] == 0.5
+    assert calls[5][0] == 1.0 and calls[5][3] == {"near_rpm": 0}  # standstill: as before
+
+
+def test_bad_steady_options_are_one_line_and_touch_nothing(tmp_path):
+    out = tmp_path / "step.csv"
+    out.write_text("precious\n")
+    with Peer(rate_hz=RATE_HZ) as peer:
+        for option, value in (("--steady-rpm", "0"), ("--steady-rpm", "nan"),
+                              ("--settle-timeout-s", "0"), ("--settle-timeout-s", "inf")):
+            r = run("step", peer.path, "--from-rpm", "100", "--rpm", "120", option, value,
+                    "-o", str(out))
+            one_line_error(r, option)
+        assert set(peer.commands) <= {p.T_PING}  # refused before anything reached the board
+    assert out.read_text() == "precious\n"
