@@ -4,7 +4,14 @@ The firmware excites open loop on duty (``TARGET_DUTY``), around the duty it run
 excitation starts, and refuses one that would clip.  So the motor is first brought to an
 operating point in closed loop: ``--setpoint-rpm``, or by default the speed at which the loop
 holds ``--duty`` (found from the measured steady states: a proportional guess, then secant
-steps).  Then the excitation starts with the recording; the capture ends with it; the
+steps, each held for up to 1 s).  The loop then holds it until it is steady for ``--settle-s``:
+the speed inside its band, its mean near the setpoint and not drifting by more than 0.1 % of
+the swing the excitation will cause (`host.settle`).  The board's untuned default gains are
+slow (an integral time of ~1.7 s on the bench, tens of seconds on the paper's plant and the
+road), and a log that starts in a creep puts the creep into the model: with a 1 s settle the
+bench's log started 3.8 rpm below its setpoint, the paper plant's 0.7 rpm, the road's 14 rpm
+mid-oscillation.  Then the
+excitation starts with the recording; the capture ends with it; the
 excitation is stopped and the setpoint set to 0 whatever happens.  The CSV is what
 ``host identify`` reads; its header holds every excitation parameter.
 
@@ -13,8 +20,9 @@ Defaults for a hub motor on the bench (wheel lifted): PRBS of +-15 % duty around
 the ~12 ms of actuation and hall-estimator delay), one full period of the longest sequence that
 fits in ``--seconds`` (60 s: order 10, 1023 bits, 51.2 s) -- a whole period has a flat spectrum.
 Measured on the emulator: DC gain within 0.1 % of the motor's, validation fit 97.7 %
-(docs/identification.md).  On the road (rider and bike, time constant ~6 s) use bits of
-~0.5 s and a longer run.
+(docs/identification.md).  The same defaults identify the road (rider and bike, time constant
+~6 s: DC gain within 0.2 %, pole -0.161 s^-1) and the paper's plant (with ``host identify
+--auto``: DC gain within 0.3 %, the slow pole and zero within 5 %) once the start is steady.
 """
 
 from __future__ import annotations
@@ -34,6 +42,11 @@ DUTY_Q15 = 1 << 15
 DUTY_MAX = 0.95  # the firmware's output limit (firmware.app Config.duty_max_pct)
 OPERATING_TOLERANCE_DUTY = 0.02
 OPERATING_ITERATIONS = 4
+SEARCH_WINDOW_S = 1.0  # each trial point of the search holds still this long (at most)
+BAND_RPM = 1.0  # the speed's range over the window: at least; 1 % of the setpoint above 100 rpm
+NEAR_RPM = 2.0  # the start: its mean this near the setpoint, at least (1 % above 200 rpm)
+DRIFT_OF_SWING = 1e-3  # the start may drift this fraction of the excitation's rpm swing
+DRIFT_MIN_RPM = 1 / 32  # half the board's 1/16 rpm
 FIRST_GUESS_RPM = 100.0
 RPM_LIMITS = (10.0, 440.0)  # operating setpoints tried: above standstill, below the firmware's cap
 
@@ -99,14 +112,39 @@ class Operating:
     def __init__(self, lnk: linkmod.Link, info: linkmod.BoardInfo, window_s: float,
                  timeout_s: float):
         self.lnk, self.info, self.window_s, self.timeout_s = lnk, info, window_s, timeout_s
+        self.setpoint_rpm: float | None = None  # the last one sent
 
-    def hold(self, setpoint_rpm: float) -> tuple[float, float, float]:
-        """(setpoint, steady rpm, steady duty) after setting ``setpoint_rpm``."""
-        settle.set_setpoint(self.lnk, setpoint_rpm)
-        band = max(1.0, 0.01 * setpoint_rpm)
-        s = settle.wait_steady(self.lnk, self.info, f"the speed did not settle at "
-                               f"{setpoint_rpm:.1f} rpm", self.window_s, band, self.timeout_s)
-        return round(setpoint_rpm * RPM_ONE) / RPM_ONE, s.rpm, s.duty
+    def hold(self, setpoint_rpm: float, drift_rpm: float | None = None
+             ) -> tuple[float, float, float]:
+        """(setpoint, steady rpm, steady duty) after setting ``setpoint_rpm``.
+
+        Without ``drift_rpm`` (a point of the search, which needs the duty to 0.02): the speed
+        inside its band for the search's window (at most 1 s).  With it (the start of the
+        excitation): for the whole ``--settle-s``, its mean also near the setpoint and not
+        drifting more than ``drift_rpm``.
+        """
+        sp = round(setpoint_rpm * RPM_ONE) / RPM_ONE
+        if sp != self.setpoint_rpm:
+            settle.set_setpoint(self.lnk, sp)
+            self.setpoint_rpm = sp
+        what = f"the speed did not settle at {setpoint_rpm:.1f} rpm"
+        band = max(BAND_RPM, 0.01 * sp)
+        if drift_rpm is None:
+            s = settle.wait_steady(self.lnk, self.info, what, min(self.window_s, SEARCH_WINDOW_S),
+                                   band, self.timeout_s)
+        else:
+            s = settle.wait_steady(self.lnk, self.info, what, self.window_s, band,
+                                   self.timeout_s, near_rpm=sp,
+                                   near_tol_rpm=max(NEAR_RPM, 0.01 * sp), drift_rpm=drift_rpm)
+        return sp, s.rpm, s.duty
+
+    def steady(self, point: tuple[float, float, float], amplitude: float
+               ) -> tuple[float, float, float]:
+        """Hold ``point``'s setpoint until steady, drifting less than ``DRIFT_OF_SWING`` of the
+        swing ``amplitude`` causes there (its rpm/duty as the gain)."""
+        sp, rpm, duty = point
+        swing_rpm = amplitude * abs(rpm) / duty if duty > 0 else 0.0
+        return self.hold(sp, max(DRIFT_MIN_RPM, DRIFT_OF_SWING * swing_rpm))
 
     def find(self, duty: float) -> tuple[float, float, float]:
         """The setpoint at which the loop holds ``duty``: proportional guess, then secant."""
@@ -189,9 +227,11 @@ def _check_room(ex: Excitation, duty: float, amplitude: float) -> None:
 @click.option("--f1", type=float, default=5.0, show_default=True, help="Chirp end (Hz).")
 @click.option("--seconds", type=click.FloatRange(0.1, 600), default=60.0, show_default=True,
               help="Length of the excitation (a PRBS: its full period, at most this).")
-@click.option("--settle-s", type=click.FloatRange(0.05, 60), default=1.0, show_default=True,
-              help="How long the speed must hold still at the operating point.")
-@click.option("--settle-timeout-s", type=click.FloatRange(0.1), default=30.0, show_default=True)
+@click.option("--settle-s", type=click.FloatRange(0.05, 60), default=2.0, show_default=True,
+              help="How long the speed must hold still, without drifting, at the operating "
+                   "point before the excitation.")
+@click.option("--settle-timeout-s", type=click.FloatRange(0.1), default=60.0, show_default=True,
+              help="Give up on an operating point that does not settle within this long.")
 @click.option("-o", "--output", default="run.csv", show_default=True, help="Run log to write.")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON on stdout.")
 @click.option("--baud", default=115200, show_default=True, help="Line rate (ignored by USB CDC).")
@@ -206,7 +246,9 @@ def command(port: str, kind: str, amplitude: float, duty: float, setpoint_rpm: f
         failed = True
         try:
             point = Operating(lnk, info, settle_s, settle_timeout_s)
-            sp, rpm, held = point.hold(setpoint_rpm) if setpoint_rpm else point.find(duty)
+            found = point.hold(setpoint_rpm) if setpoint_rpm else point.find(duty)
+            _check_room(ex, found[2], amplitude)
+            sp, rpm, held = point.steady(found, amplitude)
             _check_room(ex, held, amplitude)
             meta = {"test": "excite", "excitation": ex.kind, "target": "duty",
                     "amplitude_duty": amplitude, "offset_duty": round(held, 6),

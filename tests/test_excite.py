@@ -93,3 +93,44 @@ def test_bad_options_ports_and_silent_board(tmp_path):
     with Peer(mute=True) as peer:
         one_line_error(run("excite", peer.path, "-o", str(out)), "does not answer ping")
     assert not out.exists()
+
+
+def test_the_excitation_starts_only_once_the_operating_point_is_steady(tmp_path, monkeypatch):
+    # The search holds each trial point for its band only; the point found is then held for
+    # the whole --settle-s, its mean near the setpoint and drifting less than 0.1 % of the
+    # swing the PRBS will cause (0.15 duty x the point's rpm/duty, the peer's 400).
+    from host import settle
+
+    calls = []
+    real = settle.wait_steady
+
+    def record(lnk, info, what, window_s, band_rpm, timeout_s, **kw):
+        calls.append((window_s, band_rpm, timeout_s, kw))
+        return real(lnk, info, what, window_s, band_rpm, timeout_s, **kw)
+
+    monkeypatch.setattr("host.settle.wait_steady", record)
+    with Peer(rate_hz=RATE_HZ) as peer:
+        r = run("excite", peer.path, "--seconds", "1", "--bit-ms", "20", "--settle-s", "0.3",
+                "--settle-timeout-s", "5", "-o", str(tmp_path / "run.csv"))
+    assert r.returncode == 0, r.stderr
+    *search, final = calls
+    assert search and all(c[0] == 0.3 and c[3] == {} for c in search)
+    window, band, timeout, kw = final
+    sp = kw["near_rpm"]
+    assert (window, timeout, band) == (0.3, 5, max(1.0, 0.01 * sp))
+    assert kw["near_tol_rpm"] == max(2.0, 0.01 * sp)
+    assert kw["drift_rpm"] == pytest.approx(1e-3 * 0.15 * 400, rel=0.05)
+    log = read_run(str(tmp_path / "run.csv"))
+    assert float(log.meta["operating_setpoint_rpm"]) == sp
+
+
+def test_an_operating_point_that_never_holds_still_is_one_line(tmp_path):
+    out = tmp_path / "run.csv"
+    # the wheel rolls on at 110 rpm whatever the setpoint: still, but not at the operating point
+    with Peer(rate_hz=RATE_HZ, coast=True) as peer:
+        peer.rpm_q4 = 110 * 16
+        r = run("excite", peer.path, "--setpoint-rpm", "120", "-o", str(out), "--settle-s",
+                "0.2", "--settle-timeout-s", "1")
+        assert peer.tests == [] and peer.setpoint_q4 == 0
+    one_line_error(r, "did not settle at 120.0 rpm", "-10.0000 from 120")
+    assert not out.exists()
