@@ -77,8 +77,10 @@ def run_chain(plant: str, out: pathlib.Path, speed: float, rpm: float, small) ->
         host("flash", port, "--yes")
         _say("excite: PRBS on the duty around an operating point, captured to a CSV")
         host("excite", port, "-o", str(out / "prbs.csv"))
-        _say("identify: a 3-pole, 1-zero transfer function from duty to rpm")
-        host("identify", str(out / "prbs.csv"), "-o", str(out / "model.json"),
+        # --auto: the paper's 3 poles and 1 zero cannot hold both the loop's delay and the
+        # paper plant's slow pole-zero pair; the order is chosen on held-out data
+        _say("identify: a transfer function from duty to rpm, its order chosen on held-out data")
+        host("identify", str(out / "prbs.csv"), "--auto", "-o", str(out / "model.json"),
              "--plot", str(out / "fit.png"))
         _say("tune: Ziegler-Nichols and firefly on the firmware's own fixed-point loop")
         host("tune", str(out / "model.json"), "--setpoint", str(rpm), "-o",
