@@ -160,6 +160,7 @@ def _timing(problem: tuning.Problem, settings: firefly.Settings) -> dict:
     sample = tuning.default_bounds(problem).to_gains(rng.random((4, 3)))
     plain_runs = [_plain_python_s(problem, tuning.quantise(sample)) for _ in range(PLAIN_RUNS)]
     plain_s = statistics.median(plain_runs)
+    _python_control_itae(problem, sample[0])  # imports control: not part of a candidate
     t0 = time.perf_counter()
     for row in sample:
         _python_control_itae(problem, row)
