@@ -169,10 +169,7 @@ def _move(x, costs, alpha, beta0, gamma, eps):
     for j in range(n):
         for i in range(j + 1, n):
             if costs[i] > costs[j]:
-                r2 = 0.0
-                for m in range(dims):
-                    r2 += (x[i, m] - x[j, m]) ** 2
-                beta = beta0 * math.exp(-gamma * r2)
+                beta = _attraction(x, i, x, j, beta0, gamma)
                 for m in range(dims):
                     x[i, m] += beta * (x[j, m] - x[i, m])
     for i in range(n):
@@ -192,12 +189,18 @@ def _move_reference(x, costs, alpha, beta0, gamma, jitter):
     for j in range(n):
         for i in range(n):
             if costs[i] > costs[j]:
-                r2 = 0.0
-                for m in range(dims):
-                    r2 += (x[i, m] - x_old[j, m]) ** 2
-                beta = beta0 * math.exp(-gamma * r2)
+                beta = _attraction(x, i, x_old, j, beta0, gamma)
                 for m in range(dims):
                     x[i, m] += beta * (x_old[j, m] - x[i, m]) + alpha * jitter[j, i, m]
     for i in range(n):
         for m in range(dims):
             x[i, m] = min(max(x[i, m], 0.0), 1.0)
+
+
+@jit.kernel
+def _attraction(x, i, towards, j, beta0, gamma):
+    """``beta0 exp(-gamma r^2)``, r the distance from ``x[i]`` to ``towards[j]``."""
+    r2 = 0.0
+    for m in range(x.shape[1]):
+        r2 += (x[i, m] - towards[j, m]) ** 2
+    return beta0 * math.exp(-gamma * r2)
