@@ -23,7 +23,7 @@ Three choices differ from ``fa_ndim.m``, each from Yang's own description of the
   per gain, kept only if it is not dimmer (its evaluation is one of the generation's 50).
 
 Alpha is damped every generation, ``alpha_t = alpha f ** (t / generations)``, so it ends at
-``f`` (default 0.003) of its start: a wide search first, a fine one at the end (Yang's
+``f`` (default 0.001) of its start: a wide search first, a fine one at the end (Yang's
 ``alpha_new`` damps to ``1e-4 / 0.9``).  docs/tuning.md has the measurements behind each choice.
 """
 
@@ -53,7 +53,7 @@ class Settings:
     alpha: float = 0.5
     beta0: float = 0.5
     gamma: float = 0.5
-    alpha_final_fraction: float = 0.003
+    alpha_final_fraction: float = 0.001
     reference: bool = False
 
     @property
