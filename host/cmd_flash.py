@@ -40,7 +40,7 @@ def command(port: str, board: str, mpy: bool, yes: bool, baud: int) -> None:
     with tempfile.TemporaryDirectory(prefix="ebike-flash-") as tmp:
         staged = flash.stage(target, Path(tmp), mpy)
         if emulator:
-            flash.flash_emulator(emulator, staged)
+            flash.flash_emulator(emulator, staged, port, baud)
         else:
             released = flash.release(port, baud)
             if not released:

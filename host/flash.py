@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import ast
 import pathlib
+import queue
 import shutil
 import subprocess
 import sys
@@ -209,12 +210,38 @@ def check_version(info: linkmod.BoardInfo, port: str) -> None:
 
 # ---- an emulated board ----
 
-def flash_emulator(entry, staged: Staged) -> None:
-    """Replace the board folder's firmware and main.py, then power-cycle the emulated board."""
+def flash_emulator(entry, staged: Staged, port: str, baud: int,
+                   timeout_s: float | None = None) -> None:
+    """Replace the board folder's firmware and main.py, power-cycle the emulated board, and
+    wait for its boot frame.
+
+    The emulator reboots between two control periods, after the signal: until then the old
+    firmware still answers, so a ping could not tell the reboot has happened, and a command
+    sent at once (``host push`` after ``host flash``) would be lost with the old firmware.
+    """
     from hil_sim import board_folder
 
-    try:
-        board_folder.flash(entry.board_dir, staged.root / "firmware", staged.root / "main.py")
-        entry.reboot()
-    except (OSError, ProcessLookupError) as exc:
-        raise HostError(f"cannot flash the emulator's folder {entry.board_dir}: {exc}") from exc
+    timeout_s = BOOT_TIMEOUT_S if timeout_s is None else timeout_s
+    with linkmod.Link(port, baud) as lnk:  # listening before the reboot: its boot frame
+        try:
+            board_folder.flash(entry.board_dir, staged.root / "firmware", staged.root / "main.py")
+            entry.reboot()
+        except (OSError, ProcessLookupError) as exc:
+            raise HostError(f"cannot flash the emulator's folder {entry.board_dir}: {exc}") \
+                from exc
+        _wait_for_boot(lnk, port, timeout_s)
+
+
+def _wait_for_boot(lnk: linkmod.Link, port: str, timeout_s: float) -> None:
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            frame = lnk.telemetry.get(timeout=max(0.0, deadline - time.monotonic()))
+        except queue.Empty:
+            raise HostError(f"the emulator on {port} did not reboot within {timeout_s:g} s "
+                            "(no boot frame)") from None
+        if frame.ftype == protocol.T_BOOT:
+            return
+        if frame.ftype == linkmod.T_PORT_GONE:
+            raise HostError(f"the emulator on {port} went away while rebooting: "
+                            f"{frame.payload.decode(errors='replace')}")

@@ -229,6 +229,11 @@ class Peer:
             self.mode = "duty" if target == p.TARGET_DUTY else "setpoint"
         self._excite = ex
 
+    def power_cycle(self) -> None:
+        """As `host sim` does on a reboot request: the board starts over (a boot frame)."""
+        self.mode = "closed"
+        self._reset()
+
     def _reset(self) -> None:
         """As a real board after a reset: new clock, seq from 0, stream off, a boot frame."""
         self._seq = 0

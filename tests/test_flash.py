@@ -194,7 +194,7 @@ def test_flashing_the_emulator_writes_its_folder_and_power_cycles_it(tmp_path):
 
         def power_cycle(signum, frame):
             reboots.append(signum)
-            peer.mode = "closed"
+            peer.power_cycle()
 
         previous = signal.signal(signal.SIGUSR1, power_cycle)
         try:
@@ -210,6 +210,22 @@ def test_flashing_the_emulator_writes_its_folder_and_power_cycles_it(tmp_path):
     assert not (board_dir / "firmware" / "boards" / "rp2.py").exists()
     assert not (board_dir / "firmware" / "stale.py").exists()
     assert (board_dir / "gains.bin").read_bytes() == b"saved"  # the saved gains survive
+
+
+def test_flashing_the_emulator_waits_for_the_reboot(tmp_path, monkeypatch):
+    # Until the emulator reboots, the old firmware answers pings: only its boot frame says the
+    # new one runs, so that a `host push` right after `host flash` reaches the new firmware.
+    board_dir = tmp_path / "board"
+    board_dir.mkdir()
+    staged = flash.stage("sil", tmp_path / "staged", mpy=False)
+    with Peer() as peer:
+        late = registry.Entry(peer.path, board_dir, os.getpid())
+        monkeypatch.setattr(registry.Entry, "reboot", lambda self: None)  # signal never acted on
+        with pytest.raises(HostError, match="did not reboot within 0.5 s"):
+            flash.flash_emulator(late, staged, peer.path, 115200, timeout_s=0.5)
+        monkeypatch.setattr(registry.Entry, "reboot", lambda self: peer.power_cycle())
+        flash.flash_emulator(late, staged, peer.path, 115200, timeout_s=5)
+    assert (board_dir / "firmware" / "boards" / "sil.py").is_file()
 
 
 def test_registry_publish_lookup_and_stale_entries(tmp_path):
