@@ -162,9 +162,13 @@ def write_gains(path: str, row: dict, rate_hz: int, setpoint_rpm: float, csv_pat
 
 
 def _steady(lnk, info, rpm: float, settle_s: float, timeout_s: float) -> settle.Steady:
+    """The loop steady at ``rpm``: inside a band of 1 % (at least 1 rpm), its mean within the
+    band of ``rpm`` and not creeping (a tenth of the band between the window's halves), so a
+    slow mode does not drift under the relay's oscillation (`host.settle`)."""
     settle.set_setpoint(lnk, rpm)
+    band = max(1.0, 0.01 * rpm)
     return settle.wait_steady(lnk, info, f"the speed did not settle at {rpm:g} rpm", settle_s,
-                              max(1.0, 0.01 * rpm), timeout_s)
+                              band, timeout_s, near_rpm=rpm, drift_rpm=band / 10)
 
 
 def _print(ult: zn.Ultimate, a_rpm: float, d: float, cycles: int) -> None:

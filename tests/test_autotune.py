@@ -81,3 +81,20 @@ def test_bad_port_and_silent_board(tmp_path):
         one_line_error(run("autotune", peer.path, "--csv", str(tmp_path / "r.csv")),
                        "does not answer ping")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_the_relay_starts_from_a_speed_that_has_stopped_creeping(monkeypatch):
+    # A band alone lets a slow mode creep under the relay (host.settle); both waits hold the
+    # window's mean to the setpoint and its drift to a tenth of the band.
+    from host.errors import HostError
+
+    calls = []
+
+    def record(lnk, info, what, window_s, band_rpm, timeout_s, **kw):
+        calls.append((window_s, band_rpm, kw))
+        raise HostError("recorded")
+
+    monkeypatch.setattr("host.settle.wait_steady", record)
+    with _peer() as peer:
+        one_line_error(run("autotune", peer.path, "--setpoint-rpm", "250", *FAST), "recorded")
+    assert calls == [(0.2, 2.0, {"near_rpm": 200.0, "drift_rpm": 0.2})]
