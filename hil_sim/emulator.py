@@ -390,7 +390,7 @@ class Emulator:
         if self.t_us - down >= self.watchdog_us:
             self._event("watchdog", "reset by the watchdog")
             self.fw.kill()
-            self._boot()
+            self._boot(watchdog_reset=True)
 
     def _firmware_down(self, kind: str, detail: str) -> None:
         self._event(kind, detail)
@@ -409,7 +409,7 @@ class Emulator:
         self._power_on_us = self.t_us + max(self.period_us, int(round(off_s * 1e6)))
         self._event("power_off", f"back at {self._power_on_us * 1e-6:.6f} s")
 
-    def _boot(self) -> None:
+    def _boot(self, watchdog_reset: bool = False) -> None:
         if self.fw.alive:
             self.fw.kill()
         self._boot_us = self.t_us
@@ -418,8 +418,9 @@ class Emulator:
         self._hung = False
         self._down_since_us = None
         self._edge_backlog.clear()
-        self.fw.start()
-        self._event("boot", f"boot {self.fw.boots} from {self.board_dir}")
+        self.fw.start(watchdog_reset)
+        self._event("boot", f"boot {self.fw.boots} from {self.board_dir}"
+                    + (" (reset cause: watchdog)" if watchdog_reset else ""))
 
     def _event(self, kind: str, detail: str) -> None:
         self.events.append((self.t_s, kind, detail))

@@ -16,7 +16,7 @@ import subprocess
 import sys
 import tempfile
 
-from firmware.boards.sil import EDGES_MAX, RX_MAX
+from firmware.boards.sil import EDGES_MAX, RESET_CAUSE_ENV, RX_MAX
 
 _T_HEAD = struct.Struct("<cIBB")  # b"T", now_us, brake, n_edges
 _EDGE = struct.Struct("<IB")
@@ -74,14 +74,18 @@ class FirmwareProcess:
     def alive(self) -> bool:
         return self._proc is not None and self._proc.poll() is None
 
-    def start(self) -> None:
-        """Boot: run main.py in a fresh interpreter (the folder's files are the board's flash)."""
+    def start(self, watchdog_reset: bool = False) -> None:
+        """Boot: run main.py in a fresh interpreter (the folder's files are the board's flash);
+        ``watchdog_reset``: the board reports the watchdog as its reset cause."""
         if self._proc is not None:
             raise FirmwareError("firmware already running")
         args = [self.micropython]
         if self.heapsize:
             args += ["-X", f"heapsize={self.heapsize}"]
         env = dict(os.environ, MICROPYPATH=f"{self.board_dir}{os.pathsep}.frozen")
+        env.pop(RESET_CAUSE_ENV, None)
+        if watchdog_reset:
+            env[RESET_CAUSE_ENV] = "wdt"
         self._stderr = tempfile.TemporaryFile()
         # its own session: a Ctrl-C at the terminal stops the emulator, which then quits the
         # firmware cleanly, instead of interrupting the firmware in the middle of a period

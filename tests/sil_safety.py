@@ -38,6 +38,7 @@ class Session:
         self._decoder = p.Decoder(self._on_frame)
         self._seen = 0
         self.rows: list[Row] = []
+        self.boot_wdt: list[int] = []  # per boot frame: 1 if the watchdog caused the reset
         self._t16 = None
         self.pings_s: list[float] = []  # simulated times the heartbeat pings were sent
 
@@ -92,6 +93,8 @@ class Session:
     def _on_frame(self, ftype: int, seq: int, payload: memoryview) -> None:
         if ftype in (p.T_ACK, p.T_NAK):
             self.replies[seq] = (ftype, bytes(payload))
+        elif ftype == p.T_BOOT:  # its last field: the watchdog caused the reset
+            self.boot_wdt.append(p.unpack(p.MESSAGE[p.T_BOOT][0], payload)[-1])
         elif ftype == p.T_TELEM_EXT:
             t16, sp, rpm, duty_faults, faults, _, _, _ = p.unpack(_EXT, payload)
             self.rows.append(Row(self._unwrap(t16), sp / RPM_ONE, rpm / RPM_ONE,

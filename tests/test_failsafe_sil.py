@@ -217,6 +217,11 @@ def test_a_hung_control_loop_is_detected_and_the_watchdog_resets(tmp_path):
     with Session(main_py=main_py, hang_after_s=0.1, watchdog_s=0.25) as s:
         s.stream_and_hold(HOLD_RPM)
         s.run(2.5)
+        status = s.send(p.T_STATUS)
+        s.run(0.05)
+        rtype, fields = s.reply(status)
+    assert s.boot_wdt == [0, 1]  # the board after the reset says why, as rp2 and esp32 do
+    assert rtype == p.T_ACK and fields[0] & p.FAULT_WATCHDOG
     kinds = [k for _, k, _ in s.sim.events]
     hang_s = s.sim.hangs[0]
     reset_s = next(t for t, k, _ in s.sim.events if k == "watchdog")

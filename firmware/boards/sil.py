@@ -29,6 +29,9 @@ _EDGE = const(5)  # u32 t_us, u8 state
 _D_HEAD = const(9)  # b"D", u16 duty_u16, u32 liveness, u16 n_tx
 _MSG_T = const(0x54)  # b"T"
 _MSG_Q = const(0x51)  # b"Q"
+# The emulator starts the interpreter with this set to "wdt" after its watchdog reset the
+# board, as machine.reset_cause() tells a real one.
+RESET_CAUSE_ENV = "EBIKE_SIL_RESET_CAUSE"
 
 
 class LockstepError(Exception):
@@ -55,6 +58,7 @@ class Board:
         self._out[0] = ord("D")
         self._tx_n = 0
         self.fs_root = os.getcwd()
+        self.wdt_reset = 1 if os.getenv(RESET_CAUSE_ENV) == "wdt" else 0
         self.now_us = 0  # the last T's time: the sil board's clock, for diagnostics
         self.overruns = 0  # control steps that came later than one period after their due time
         self.rx_dropped = 0  # host bytes lost because the receive buffer was full
