@@ -73,6 +73,16 @@ class MotorParams:
     b_nm_s_per_rad: float = 0.011
     coulomb_nm: float = 0.15
 
+    def __post_init__(self):
+        _check(self, positive=("v_bus_v", "r_ohm", "l_h", "ke_v_s_per_rad", "i_max_a",
+                               "j_kg_m2"),
+               at_least_zero=("i_regen_max_a", "b_nm_s_per_rad", "coulomb_nm"))
+        if not 0.0 <= self.dead_band_duty < 1.0:
+            raise ValueError(f"dead_band_duty must be in [0, 1), not {self.dead_band_duty!r}")
+        if isinstance(self.pole_pairs, bool) or not isinstance(self.pole_pairs, int) or (
+                self.pole_pairs < 1):
+            raise ValueError(f"pole_pairs must be a whole number >= 1, not {self.pole_pairs!r}")
+
     @property
     def kt_nm_per_a(self):
         return self.ke_v_s_per_rad
@@ -89,6 +99,10 @@ class RoadLoad:
     air_density_kg_m3: float = 1.2
     grade_percent: float = 0.0
     gravity_m_s2: float = 9.81
+
+    def __post_init__(self):
+        _check(self, positive=("mass_kg", "wheel_radius_m", "gravity_m_s2"),
+               at_least_zero=("crr", "cda_m2", "air_density_kg_m3"), finite=("grade_percent",))
 
     @property
     def _angle_rad(self):
@@ -418,3 +432,15 @@ def _two_modes(x_ss, dx0, slope0, lams):
     l1, l2 = lams
     a1 = (slope0 - l2 * dx0) / (l1 - l2)
     return ExpSum(x_ss, 0.0, (a1, dx0 - a1), lams)
+
+
+def _check(params, positive=(), at_least_zero=(), finite=()):
+    """ValueError naming the first field that is not a finite number in its range."""
+    for name in (*positive, *at_least_zero, *finite):
+        v = getattr(params, name)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ValueError(f"{name} must be a finite number, not {v!r}")
+        if name in positive and v <= 0:
+            raise ValueError(f"{name} must be > 0, not {v!r}")
+        if name in at_least_zero and v < 0:
+            raise ValueError(f"{name} must be >= 0, not {v!r}")

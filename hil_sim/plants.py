@@ -80,6 +80,8 @@ class PaperPlant:
     """
 
     def __init__(self, halls=None, pole_pairs=23, theta_e0_rad=0.0, max_substep_us=5000):
+        if isinstance(pole_pairs, bool) or not isinstance(pole_pairs, int) or pole_pairs < 1:
+            raise ValueError(f"pole_pairs must be a whole number >= 1, not {pole_pairs!r}")
         self.halls = halls or HallSensors()
         self.pole_pairs = pole_pairs
         poles = np.roots(PAPER_DEN)
@@ -182,6 +184,44 @@ def make_plant(name, seed=0, **options):
     load = RoadLoad(**_take(options, RoadLoad)) if name == "road" else None
     _no_more(name, options)
     return Motor(MotorParams(**motor_kw), load=load, **common)
+
+
+def physical_options(name):
+    """The physics a plant takes as options, name -> type: every `MotorParams` field (bench,
+    road), every `RoadLoad` field (road), ``pole_pairs`` (paper)."""
+    if name == "paper":
+        return {"pole_pairs": int}
+    classes = (MotorParams, RoadLoad) if name == "road" else (MotorParams,)
+    return {f.name: type(f.default) for cls in classes for f in dataclasses.fields(cls)}
+
+
+def parse_options(name, assignments):
+    """``["r_ohm=0.3", "synchronous=false", ...]`` -> typed options for `make_plant`
+    (ValueError, one line, for an unknown name or a value of the wrong kind)."""
+    types = physical_options(name)
+    options = {}
+    for text in assignments:
+        key, sep, value = text.partition("=")
+        key, value = key.strip(), value.strip()
+        if not sep or not key:
+            raise ValueError(f"{text!r} is not NAME=VALUE")
+        if key not in types:
+            raise ValueError(f"plant {name!r} has no parameter {key!r} (have: "
+                             f"{', '.join(sorted(types))})")
+        options[key] = _parse_value(key, value, types[key])
+    return options
+
+
+def _parse_value(key, value, kind):
+    if kind is bool:
+        if value.lower() not in ("true", "false", "1", "0"):
+            raise ValueError(f"{key} takes true or false, not {value!r}")
+        return value.lower() in ("true", "1")
+    try:
+        return kind(value)
+    except ValueError:
+        raise ValueError(f"{key} takes {'a whole number' if kind is int else 'a number'}, "
+                         f"not {value!r}") from None
 
 
 def _take(options, cls):

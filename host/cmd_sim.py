@@ -21,6 +21,10 @@ _POLL_S = 0.1
 @click.command(name="sim")
 @click.option("--plant", type=click.Choice(["bench", "road", "paper"]), default="bench",
               show_default=True, help="Motor model: wheel lifted, on a road, or the paper's G(s).")
+@click.option("--set", "params", multiple=True, metavar="NAME=VALUE",
+              help="A motor or road parameter of the plant (repeatable), e.g. --set r_ohm=0.3 "
+                   "--set grade_percent=4: the fields of hil_sim.motor.MotorParams (bench, road) "
+                   "and RoadLoad (road), pole_pairs (paper); docs/emulator.md has their sources.")
 @click.option("--realtime", is_flag=True,
               help="Pace at exactly 1x the wall clock and warn when the emulator falls behind.")
 @click.option("--speed", type=click.FloatRange(0.01, 100.0), default=1.0, show_default=True,
@@ -52,9 +56,9 @@ _POLL_S = 0.1
               help="Cut the power at this simulated time (s); repeatable.")
 @click.option("--power-off", type=click.FloatRange(0), default=0.5, show_default=True,
               help="Seconds the power stays off after a cut.")
-def command(plant, realtime, speed, seed, board_dir, fresh, firmware_dir, rate_hz, baud, duration,
-            hall_dropout, hall_glitch, serial_corrupt, serial_drop, brake_at, power_cut_at,
-            power_off) -> None:
+def command(plant, params, realtime, speed, seed, board_dir, fresh, firmware_dir, rate_hz, baud,
+            duration, hall_dropout, hall_glitch, serial_corrupt, serial_drop, brake_at,
+            power_cut_at, power_off) -> None:
     """Run the firmware in the MicroPython unix port against a motor model, served on a pty.
 
     Simulated time runs at --speed times the wall clock (1x by default: the host's timeouts,
@@ -67,9 +71,10 @@ def command(plant, realtime, speed, seed, board_dir, fresh, firmware_dir, rate_h
         raise HostError("--realtime runs at 1x: leave out --speed")
     if fresh and board_dir:
         raise HostError("--fresh and --board-dir exclude each other")
+    options = _plant_options(plant, params)
     folder = None if fresh else (board_dir or board_folder.default_board_dir())
     sim = Emulator(plant=plant, seed=seed, board_dir=folder, speed=speed, rate_hz=rate_hz,
-                   baud=baud, firmware_src=firmware_dir)
+                   baud=baud, firmware_src=firmware_dir, plant_options=options)
     _schedule_faults(sim, hall_dropout, hall_glitch, serial_corrupt, serial_drop, brake_at,
                      power_cut_at, power_off)
     from hil_sim import registry
@@ -96,6 +101,19 @@ def command(plant, realtime, speed, seed, board_dir, fresh, firmware_dir, rate_h
     if crashes:  # the emulator served on, as a crashed board sits there; the user must know
         raise HostError(f"the firmware crashed {len(crashes)} time(s); first: "
                         f"{crashes[0].splitlines()[0][:200]}")
+
+
+def _plant_options(plant: str, params: tuple[str, ...]) -> dict:
+    """--set values, typed and checked by building the plant once (so a bad value is one line
+    before anything starts)."""
+    from hil_sim import plants
+
+    try:
+        options = plants.parse_options(plant, params)
+        plants.make_plant(plant, **options)
+    except ValueError as exc:
+        raise HostError(f"--set: {exc}") from None
+    return options
 
 
 def _interrupt(signum, frame) -> None:

@@ -13,6 +13,7 @@ from hil_sim.plants import (
     PAPER_Y_FS_RPM,
     make_plant,
     paper_gains_to_duty,
+    parse_options,
 )
 
 
@@ -38,6 +39,39 @@ def test_options_reach_their_part_and_bad_ones_are_refused():
         make_plant("bench", grade_percent=3.0)
     with pytest.raises(ValueError, match="r_ohm"):
         make_plant("paper", r_ohm=0.1)
+
+
+def test_parameters_from_text_are_typed_checked_and_change_the_physics():
+    opts = parse_options("road", ["v_bus_v=18", "synchronous=false", "pole_pairs=20",
+                                  "grade_percent=-2.5"])
+    assert opts == {"v_bus_v": 18.0, "synchronous": False, "pole_pairs": 20,
+                    "grade_percent": -2.5}
+    assert parse_options("paper", ["pole_pairs=4"]) == {"pole_pairs": 4}
+    for name, text, words in (("bench", "grade_percent=1", "no parameter 'grade_percent'"),
+                              ("bench", "r_ohm", "not NAME=VALUE"),
+                              ("bench", "r_ohm=low", "takes a number"),
+                              ("bench", "pole_pairs=2.5", "whole number"),
+                              ("bench", "synchronous=yes", "true or false")):
+        with pytest.raises(ValueError, match=words):
+            parse_options(name, [text])
+    for name, bad, words in (("bench", {"r_ohm": -0.1}, "r_ohm must be > 0"),
+                             ("bench", {"l_h": float("nan")}, "l_h must be a finite"),
+                             ("bench", {"dead_band_duty": 1.0}, "dead_band_duty"),
+                             ("bench", {"pole_pairs": 0}, "pole_pairs"),
+                             ("road", {"mass_kg": 0.0}, "mass_kg must be > 0"),
+                             ("road", {"crr": -0.01}, "crr must be >= 0"),
+                             ("paper", {"pole_pairs": 0}, "pole_pairs")):
+        with pytest.raises(ValueError, match=words):
+            make_plant(name, **bad)
+
+    def top_rpm(**options):  # full duty for 3 s, the wheel lifted: ~Kv x V less friction
+        motor = make_plant("bench", **options)
+        for _ in range(600):
+            motor.advance(1.0, 5000)
+        return motor.rpm
+
+    full, half = top_rpm(), top_rpm(**parse_options("bench", ["v_bus_v=18"]))
+    assert half == pytest.approx(full / 2, rel=0.05)
 
 
 def test_seed_fixes_the_initial_angle_and_the_faults():

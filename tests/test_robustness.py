@@ -146,6 +146,38 @@ def test_sim_firmware_folder_without_main(tmp_path):
     one_line_error(run("sim", "--fresh", "--firmware", str(tmp_path / "fw")), "main.py")
 
 
+@pytest.mark.parametrize("args, words", [
+    (("--set", "r_ohm=-1"), ("r_ohm must be > 0",)),
+    (("--set", "nope=1"), ("no parameter 'nope'", "r_ohm")),
+    (("--plant", "paper", "--set", "r_ohm=0.3"), ("no parameter 'r_ohm'",)),
+    (("--set", "v_bus_v"), ("NAME=VALUE",)),
+])
+def test_sim_bad_parameters_are_one_line_before_anything_starts(tmp_path, args, words):
+    board = tmp_path / "board"
+    one_line_error(run("sim", "--board-dir", str(board), *args), "--set", *words)
+    assert not board.exists()  # nothing flashed, nothing locked
+
+
+def test_sim_parameters_reach_the_emulators_plant(monkeypatch):
+    import hil_sim.emulator
+
+    seen = {}
+
+    class Stop(Exception):
+        pass
+
+    def fake(**kw):
+        seen.update(kw)
+        raise Stop
+
+    monkeypatch.setattr(hil_sim.emulator, "Emulator", fake)
+    with pytest.raises(Stop):
+        run("sim", "--fresh", "--plant", "road", "--set", "grade_percent=4", "--set",
+            "i_max_a=30", "--set", "synchronous=false")
+    assert seen["plant"] == "road"
+    assert seen["plant_options"] == {"grade_percent": 4.0, "i_max_a": 30.0, "synchronous": False}
+
+
 def test_sim_board_folder_in_use(tmp_path):
     lock = board_folder.FolderLock(tmp_path)
     lock.acquire()
