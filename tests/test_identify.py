@@ -6,6 +6,7 @@ from scipy import signal
 
 from host import identify as idf
 from host.errors import HostError
+from host.identify import sampling
 
 NUM, DEN = idf.PAPER_NUM, idf.PAPER_DEN  # the paper's G(s), rpm per unit duty
 DC_GAIN = NUM[-1] / DEN[-1]
@@ -93,7 +94,7 @@ def test_simulation_is_zoh_exact_for_repeated_and_distinct_poles(den):
     t_s = np.arange(len(duty)) * 0.005
     a, b, _, _ = signal.tf2ss([1.0], den)  # states in reverse order of ours: [w'', w', w]
     ref = signal.lsim((a, b, np.eye(3), np.zeros((3, 1))), duty, t_s, interp=False)[1][:, ::-1]
-    ours = idf._simulate(den, 0.005, duty[None], 3)[:, 0].T
+    ours = sampling.states(den, 0.005, duty[None], 3)[:, 0].T
     assert np.max(np.abs(ours - ref)) < 1e-10 * np.max(np.abs(ref))
 
 

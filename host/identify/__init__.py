@@ -23,10 +23,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy import linalg
 
 from host import jit
 from host.errors import HostError
+from host.identify import sampling, tall
 
 ESTIMATION_FRACTION = 2 / 3  # the first 2/3 fit the model, the last 1/3 validate it
 MIN_SAMPLES = 200  # in the estimation part, and at least 20 per parameter
@@ -36,264 +36,6 @@ DUTY_LIMITS = (0.0, 1.0)
 MAX_POLES = 6
 AUTO_ORDERS = [(n_p, n_z) for n_p in range(1, 5) for n_z in range(n_p)]
 AUTO_TOLERANCE_POINTS = 0.2  # a bigger model must beat a smaller one by this validation fit
-
-
-# ---------------------------------------------------------------- sampled filters
-
-
-@dataclass(frozen=True)
-class _Sampled:
-    """The companion-form filter 1/A(s) sampled with a hold, in complex Schur coordinates.
-
-    ``x = Re(basis @ xi)`` are the states w, w', ..., w^(n-1) of w = v/A(s);
-    ``xi[k+1] = phi @ xi[k] + gamma_now * v[k] + gamma_next * v[k+1]``.
-    """
-
-    basis: np.ndarray  # (n, n) unitary
-    phi: np.ndarray  # (n, n) upper triangular
-    gamma_now: np.ndarray  # (n,)
-    gamma_next: np.ndarray  # (n,), zero for a zero-order hold
-
-
-def _companion(den: np.ndarray) -> np.ndarray:
-    n = len(den) - 1
-    a_c = np.zeros((n, n))
-    a_c[np.arange(n - 1), np.arange(1, n)] = 1.0
-    a_c[-1] = -den[:0:-1]
-    return a_c
-
-
-def _expm(m: np.ndarray) -> np.ndarray:
-    """exp(m) of a small matrix by scaling, a degree-18 Taylor series and squaring.
-
-    Here ||m|| is about |pole| * dt << 1, so the series alone is exact to rounding; scipy's
-    expm costs milliseconds per call where its threaded BLAS competes for 2 busy cores.
-    """
-    squarings = max(0, int(np.ceil(np.log2(max(np.abs(m).sum(axis=0).max(), 1e-300) / 0.5))))
-    m = m / 2.0**squarings
-    e = np.eye(len(m), dtype=m.dtype)
-    for k in range(18, 0, -1):  # Horner: I + m/1 (I + m/2 (I + ...))
-        e = np.eye(len(m), dtype=m.dtype) + (m @ e) / k
-    for _ in range(squarings):
-        e = e @ e
-    return e
-
-
-def _sample(den: np.ndarray, dt_s: float, first_order_hold: bool = False) -> _Sampled:
-    """Sample 1/A(s) exactly for a zero-order hold (or a first-order hold) on its input."""
-    n = len(den) - 1
-    t_c, basis = linalg.schur(_companion(den), output="complex")
-    b_c = basis.conj()[-1]  # basis^H @ e_(n-1)
-    size = n + 2 if first_order_hold else n + 1
-    m = np.zeros((size, size), complex)
-    m[:n, :n] = t_c * dt_s
-    m[:n, n] = b_c * dt_s
-    if first_order_hold:
-        m[n, n + 1] = 1.0
-    e = _expm(m)
-    if not first_order_hold:
-        return _Sampled(basis, np.triu(e[:n, :n]), e[:n, n], np.zeros(n, complex))
-    return _Sampled(basis, np.triu(e[:n, :n]), e[:n, n] - e[:n, n + 1], e[:n, n + 1])
-
-
-def _schur_states(sampled: _Sampled, v: np.ndarray, rows: int) -> np.ndarray:
-    """The first ``rows`` companion states Re(basis @ xi) from rest, (rows, columns, samples),
-    for each row of ``v``."""
-    out = np.zeros((rows,) + v.shape)
-    _schur_kernel(sampled.phi, sampled.gamma_now, sampled.gamma_next,
-                  np.ascontiguousarray(sampled.basis[:rows]), np.ascontiguousarray(v, float), out)
-    return out
-
-
-@jit.kernel
-def _schur_kernel(phi, g_now, g_next, basis, v, out):
-    """xi[k] = phi xi[k-1] + g_now v[k-1] + g_next v[k] (xi[0] = 0), phi upper triangular;
-    out[r, c, k] = Re(basis[r] @ xi[k])."""
-    n = phi.shape[0]
-    xi = np.zeros(n, np.complex128)
-    for c in range(v.shape[0]):
-        xi[:] = 0
-        for k in range(1, v.shape[1]):
-            for i in range(n):  # top down: row i reads only old rows j >= i
-                acc = g_now[i] * v[c, k - 1] + g_next[i] * v[c, k]
-                for j in range(i, n):
-                    acc += phi[i, j] * xi[j]
-                xi[i] = acc
-            for r in range(out.shape[0]):
-                total = 0.0
-                for j in range(n):
-                    total += basis[r, j].real * xi[j].real - basis[r, j].imag * xi[j].imag
-                out[r, c, k] = total
-
-
-def _tall_gram(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a.T @ b for tall a (N, p) and b (N, q), in one compiled pass: OpenBLAS's threads cost
-    milliseconds on these thin products when they compete for 2 busy cores."""
-    out = np.zeros((a.shape[1], b.shape[1]))
-    _gram_kernel(np.ascontiguousarray(a, float), np.ascontiguousarray(b, float), out)
-    return out
-
-
-def _sum_squares(x: np.ndarray) -> float:
-    """x @ x without BLAS: OpenBLAS threads a long dot product, and its idle threads then spin
-    for milliseconds on the cores the rest of the fit needs."""
-    return float(np.einsum("i,i->", x, x))
-
-
-def _tall_dot(a: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """a @ c for tall a (N, p) and c (p,), compiled (see `_tall_gram`)."""
-    return _tall_matmul(a, c[:, None])[:, 0]
-
-
-def _tall_matmul(a: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """a @ w for tall a (N, p) and small w (p, q), compiled (see `_tall_gram`)."""
-    out = np.zeros((a.shape[0], w.shape[1]))
-    _matmul_kernel(np.ascontiguousarray(a, float), np.ascontiguousarray(w, float), out)
-    return out
-
-
-@jit.kernel
-def _gram_kernel(a, b, out):
-    for k in range(a.shape[0]):
-        for i in range(a.shape[1]):
-            aki = a[k, i]
-            for j in range(b.shape[1]):
-                out[i, j] += aki * b[k, j]
-
-
-@jit.kernel
-def _matmul_kernel(a, w, out):
-    for k in range(a.shape[0]):
-        for i in range(a.shape[1]):
-            aki = a[k, i]
-            for j in range(w.shape[1]):
-                out[k, j] += aki * w[i, j]
-
-
-def _lstsq(d: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Least squares by the scaled Gram matrix and one refinement step (rank-deficiency safe),
-    for one right-hand side ``y`` (N,) or several (N, q).
-
-    Faster than LAPACK's lstsq on a tall, thin matrix; the refinement step restores the
-    accuracy lost by squaring.  Non-finite data give NaN coefficients, not an exception, so a
-    search can reject the trial model that produced them.
-    """
-    rhs = y.reshape(len(y), -1)
-    gram = _tall_gram(d, d)
-    if not (np.all(np.isfinite(gram)) and np.all(np.isfinite(rhs))):
-        return np.full((d.shape[1],) + y.shape[1:], np.nan)
-    scale = np.sqrt(np.diag(gram))
-    scale[scale == 0] = 1.0
-    w, v = np.linalg.eigh(gram / np.outer(scale, scale))
-    keep = w > w[-1] * 1e-13
-    pinv = (v[:, keep] / w[keep]) @ v[:, keep].T / np.outer(scale, scale)  # (D^T D)^+
-    c = pinv @ _tall_gram(d, rhs)
-    c += pinv @ _tall_gram(d, rhs - _tall_matmul(d, c))
-    return c.reshape((d.shape[1],) + y.shape[1:])
-
-
-def _cexpm1(z: np.ndarray) -> np.ndarray:
-    """exp(z) - 1 without cancellation for small complex z."""
-    x, y = z.real, z.imag
-    return np.expm1(x) * np.cos(y) - 2.0 * np.sin(y / 2.0) ** 2 + 1j * np.exp(x) * np.sin(y)
-
-
-@dataclass(frozen=True)
-class _Modes:
-    """1/A(s) as a sum of first-order modes 1/(s - p), one per real pole or conjugate pair.
-
-    States: ``x_j = sum_i Re(weight[j, i] * m_i)`` with ``m_i[k] = lam_i m_i[k-1]
-    + g_next_i v[k] + g_now_i v[k-1]``.
-    """
-
-    poles: np.ndarray  # rad/s, one per real pole or conjugate pair (imag >= 0)
-    lam: np.ndarray
-    weight: np.ndarray  # (n, modes): p^j / A'(p), doubled for a pair
-    g_now: np.ndarray
-    g_next: np.ndarray
-
-
-def _modes(den: np.ndarray, dt_s: float, first_order_hold: bool) -> _Modes | None:
-    """The modal form, or None when poles are too close for partial fractions to be accurate."""
-    poles = np.roots(den)
-    n = len(poles)
-    gap = np.abs(poles[:, None] - poles[None, :]) + np.diag(np.full(n, np.inf))
-    size = np.maximum(np.abs(poles)[:, None], np.abs(poles)[None, :])
-    if n > 1 and np.min(gap / size) < 1e-3:
-        return None
-    keep = poles.imag >= 0
-    is_pair = np.abs(poles.imag) > 1e-9 * np.abs(poles)
-    residue = 1.0 / np.polyval(np.polyder(den), poles)
-    p, pdt = poles[keep], poles[keep] * dt_s
-    weight = (p[None, :] ** np.arange(n)[:, None]) * residue[keep] * np.where(is_pair[keep], 2, 1)
-    e = _cexpm1(pdt)
-    g0 = e / p  # the integral of exp(p (dt - tau)) over a sample, s
-    g1 = (e - pdt) / (p * pdt) if first_order_hold else np.zeros_like(g0)
-    return _Modes(p.astype(complex), e + 1.0, weight.astype(complex), g0 - g1, g1)
-
-
-def _modal_states(m: _Modes, v: np.ndarray, rows: int) -> np.ndarray:
-    out = np.zeros((rows,) + v.shape)
-    _modal_kernel(m.lam, m.g_now, m.g_next, np.ascontiguousarray(m.weight[:rows], complex),
-                  np.ascontiguousarray(v, float), out)
-    return out
-
-
-@jit.kernel
-def _modal_kernel(lam, g_now, g_next, weight, v, out):
-    """out[j, c, k] += Re(weight[j, i] m_i[c, k]) summed over the modes i, where
-    m_i[c, k] = lam_i m_i[c, k-1] + g_next_i v[c, k] + g_now_i v[c, k-1], from rest."""
-    for i in range(lam.shape[0]):
-        for c in range(v.shape[0]):
-            m = 0j
-            before = 0.0
-            for k in range(v.shape[1]):
-                m = lam[i] * m + g_next[i] * v[c, k] + g_now[i] * before
-                before = v[c, k]
-                for j in range(out.shape[0]):
-                    out[j, c, k] += weight[j, i].real * m.real - weight[j, i].imag * m.imag
-
-
-@jit.kernel
-def _powers_kernel(lam, out):
-    """out[i, k] = lam_i^k: the sampled free response of each mode."""
-    for i in range(lam.shape[0]):
-        z = 1.0 + 0j
-        for k in range(out.shape[1]):
-            out[i, k] = z
-            z *= lam[i]
-
-
-def _simulate(den: np.ndarray, dt_s: float, v: np.ndarray, rows: int,
-              first_order_hold: bool = False) -> np.ndarray:
-    """States w, w', ... (the first ``rows``) of w = v/A(s) from rest, for each row of ``v``:
-    (rows, columns, samples). Modal when the poles are apart, Schur coordinates otherwise."""
-    m = _modes(den, dt_s, first_order_hold)
-    if m is not None:
-        return _modal_states(m, v, rows)
-    return _schur_states(_sample(den, dt_s, first_order_hold), v, rows)
-
-
-def _free(den: np.ndarray, dt_s: float, samples: int) -> np.ndarray:
-    """A basis (n, samples) of the free responses of 1/A(s), sampled."""
-    m = _modes(den, dt_s, False)
-    n = len(den) - 1
-    if m is None:  # the states of an impulse response are free responses (x_j = e0' A^j x)
-        v = np.zeros((1, samples + 1))
-        v[0, 0] = 1.0
-        return _simulate(den, dt_s, v, n)[:, 0, 1:]
-    powers = _mode_powers(m, samples)
-    rows = []
-    for lam, z in zip(m.lam, powers, strict=True):  # one real sequence per real pole, two per pair
-        rows += [z.real] if lam.imag == 0 else [z.real, z.imag]
-    return np.vstack(rows)
-
-
-def _mode_powers(m: _Modes, samples: int) -> np.ndarray:
-    """lam_i^k for k < samples, (modes, samples) complex."""
-    out = np.empty((len(m.lam), samples), complex)
-    _powers_kernel(np.asarray(m.lam, complex), out)
-    return out
 
 
 # ---------------------------------------------------------------- the output-error model
@@ -312,14 +54,14 @@ def _regressors(den: np.ndarray, n_zeros: int, dt_s: float, duty: np.ndarray, du
     if cache is not None and key in cache:
         x_duty, x_one = cache[key]
     else:
-        x = _simulate(den, dt_s, np.vstack([duty, np.ones(len(duty))]), n_zeros + 1)
+        x = sampling.states(den, dt_s, np.vstack([duty, np.ones(len(duty))]), n_zeros + 1)
         x_duty, x_one = x[:, 0], x[:, 1]
         if cache is not None:
             cache.clear()
             cache[key] = x_duty, x_one
     cols = [*(x_duty - duty_ref * x_one), np.ones(len(duty))]
     if free:
-        cols += list(_free(den, dt_s, len(duty)))
+        cols += list(sampling.free_responses(den, dt_s, len(duty)))
     return np.column_stack(cols)
 
 
@@ -398,7 +140,7 @@ def _zoh_gain_derivative(p: np.ndarray, dt_s: float) -> np.ndarray:
     series = dt_s**2 * (1 / 2 + x / 3 + x**2 / 8 + x**3 / 30 + x**4 / 144)
     small = np.abs(x) < 1e-3
     safe = np.where(small, 1.0, x)
-    e = _cexpm1(safe)
+    e = sampling.cexpm1(safe)
     closed = dt_s**2 * (safe * e - (e - safe)) / safe**2
     return np.where(small, series, closed)
 
@@ -412,7 +154,7 @@ def _output_jacobian(st: _Structure, den: np.ndarray, duty: np.ndarray, duty_ref
     first-order recursion (`_sensitivity_kernel`).  Clustered poles fall back to central
     differences.
     """
-    m = _modes(den, st.dt_s, False)
+    m = sampling.modes(den, st.dt_s, False)
     if m is None:
         return _output_jacobian_fd(st, den, duty, duty_ref, coeffs)
     n, nb, samples = len(den) - 1, st.n_zeros + 1, len(duty)
@@ -445,15 +187,15 @@ def _output_jacobian(st: _Structure, den: np.ndarray, duty: np.ndarray, duty_ref
     return jac
 
 
-def _free_jacobian(m: _Modes, weights: np.ndarray, da_p: np.ndarray, dt_s: float, n: int,
-                   samples: int) -> np.ndarray:
+def _free_jacobian(m: sampling.Modes, weights: np.ndarray, da_p: np.ndarray, dt_s: float,
+                   n: int, samples: int) -> np.ndarray:
     """d/d(den[1:]) of the free response sum Re(kappa_i lam_i^k), the weights held: lam_i^k
     moves with its pole as k dt lam_i^k, and dp_i/da_j = -p_i^j / A'(p_i)."""
     kappa, col = [], 0
-    for lam in m.lam:  # the columns of `_free`: Re lam^k, and Im lam^k for a pair
+    for lam in m.lam:  # `sampling.free_responses`' columns: Re lam^k, and Im lam^k for a pair
         kappa.append(weights[col] - (1j * weights[col + 1] if lam.imag != 0 else 0.0))
         col += 1 if lam.imag == 0 else 2
-    moving = _mode_powers(m, samples) * (dt_s * np.arange(samples))
+    moving = sampling.mode_powers(m, samples) * (dt_s * np.arange(samples))
     coef = np.column_stack([np.asarray(kappa) * -m.poles**j / da_p for j in range(n - 1, -1, -1)])
     jac = np.zeros((samples, n))
     _re_combine_kernel(coef, moving, jac)
@@ -526,8 +268,8 @@ def _trial(st: _Structure, x: np.ndarray, duty_ref0: float, duty: np.ndarray, rp
         if not (np.all(np.isfinite(den)) and np.isfinite(duty_ref)):
             return None
         d = _design(st, den, duty, duty_ref, cache)
-        coeffs = _lstsq(d, rpm)
-        r = rpm - _tall_dot(d, coeffs)
+        coeffs = tall.lstsq(d, rpm)
+        r = rpm - tall.dot(d, coeffs)
     if not np.all(np.isfinite(r)):
         return None
     return _Point(den, duty_ref, d, coeffs, r)
@@ -539,12 +281,12 @@ def _search_jacobian(st: _Structure, x: np.ndarray, pt: _Point, duty: np.ndarray
     projection on the design's columns, c held; its gradient is the exact one."""
     nb = st.n_zeros + 1
     theta = x if st.free else x[:-1]
-    jac = _tall_matmul(_output_jacobian(st, pt.den, duty, pt.duty_ref, pt.coeffs),
-                       _den_jacobian(theta))
+    jac = tall.matmul(_output_jacobian(st, pt.den, duty, pt.duty_ref, pt.coeffs),
+                      _den_jacobian(theta))
     if not st.free:  # the forced response is B/A (duty - duty_ref)
         x_one = cache[pt.den.tobytes()][1]
         jac = np.column_stack([jac, -np.einsum("i,ik->k", pt.coeffs[:nb], x_one)])
-    return -(jac - _tall_matmul(pt.design, _lstsq(pt.design, jac)))
+    return -(jac - tall.matmul(pt.design, tall.lstsq(pt.design, jac)))
 
 
 def _refine(st: _Structure, den0: np.ndarray, duty: np.ndarray, rpm: np.ndarray) -> _Refined:
@@ -569,7 +311,7 @@ def _refine(st: _Structure, den0: np.ndarray, duty: np.ndarray, rpm: np.ndarray)
     pt, evaluations = _levenberg_marquardt(trial, jacobian, x0)
     if pt is None:
         raise ArithmeticError("the output-error search found no numerically usable model")
-    return _Refined(st, pt.den, pt.duty_ref, pt.coeffs, _sum_squares(pt.residual),
+    return _Refined(st, pt.den, pt.duty_ref, pt.coeffs, tall.sum_squares(pt.residual),
                     evaluations)
 
 
@@ -605,10 +347,10 @@ def _levenberg_marquardt(trial, jacobian, x0: np.ndarray, max_evaluations: int =
     x, pt, evaluations = x0, trial(x0), 1
     if pt is None:
         return None, evaluations
-    cost, damping, growth = _sum_squares(pt.residual), None, 2.0
+    cost, damping, growth = tall.sum_squares(pt.residual), None, 2.0
     while evaluations < max_evaluations:
         jac = jacobian(x, pt)
-        gram, grad = _tall_gram(jac, jac), _tall_gram(jac, pt.residual[:, None])[:, 0]
+        gram, grad = tall.gram(jac, jac), tall.gram(jac, pt.residual[:, None])[:, 0]
         scale = np.sqrt(np.diag(gram))
         scale[scale == 0] = 1.0
         gram_s, grad_s = gram / np.outer(scale, scale), grad / scale
@@ -619,7 +361,7 @@ def _levenberg_marquardt(trial, jacobian, x0: np.ndarray, max_evaluations: int =
             step_s = np.linalg.solve(gram_s + damping * np.eye(len(x)), -grad_s)
             x_new = x + step_s / scale
             new, evaluations = trial(x_new), evaluations + 1
-            new_cost = np.inf if new is None else _sum_squares(new.residual)
+            new_cost = np.inf if new is None else tall.sum_squares(new.residual)
             predicted = float(step_s @ (damping * step_s - grad_s))
             gain = (cost - new_cost) / predicted if predicted > 0 else -1.0
             if gain > 0:
@@ -649,9 +391,9 @@ def _covariance(st: _Structure, den: np.ndarray, duty_ref: float, coeffs: np.nda
     if not st.free:
         parts.append(-np.einsum("i,ik->k", coeffs[:nb], cache[den.tobytes()][1])[:, None])
     jac = np.column_stack(parts)
-    r = rpm - _tall_dot(d, coeffs)
-    sigma2 = _sum_squares(r) / max(len(rpm) - jac.shape[1], 1)
-    gram = _tall_gram(jac, jac)
+    r = rpm - tall.dot(d, coeffs)
+    sigma2 = tall.sum_squares(r) / max(len(rpm) - jac.shape[1], 1)
+    gram = tall.gram(jac, jac)
     if not np.all(np.isfinite(gram)):
         return np.full((n + nb, n + nb), np.nan)
     scale = np.sqrt(np.diag(gram))
@@ -674,9 +416,9 @@ def _filtered(den: np.ndarray, n_zeros: int, dt_s: float, duty: np.ndarray, rpm:
     rpm states use a first-order hold (rpm is a smooth signal sampled), duty a zero-order hold.
     """
     n, samples = len(den) - 1, len(duty)
-    xu = _simulate(den, dt_s, np.vstack([duty, np.ones(samples)]), n_zeros + 1)
-    xy = _simulate(den, dt_s, np.vstack([rpm, rpm_model]), n, first_order_hold=True)
-    known = [*xu[:, 0], xu[0, 1], *_free(den, dt_s, samples)]
+    xu = sampling.states(den, dt_s, np.vstack([duty, np.ones(samples)]), n_zeros + 1)
+    xy = sampling.states(den, dt_s, np.vstack([rpm, rpm_model]), n, first_order_hold=True)
+    known = [*xu[:, 0], xu[0, 1], *sampling.free_responses(den, dt_s, samples)]
     phi = np.column_stack([*(-xy[::-1, 0]), *known])
     zeta = np.column_stack([*(-xy[::-1, 1]), *known])
     target = rpm - np.einsum("i,ik->k", den[:0:-1], xy[:, 0])  # s^n/A rpm = rpm - sum a_i s^i/A rpm
@@ -694,12 +436,12 @@ def _srivc(den0: np.ndarray, n_zeros: int, dt_s: float, duty: np.ndarray, rpm: n
     for _ in range(iterations):
         phi, zeta, target = _filtered(den, n_zeros, dt_s, duty, rpm, rpm_model)
         scale = np.sqrt(np.einsum("ij,ij->j", phi, phi))
-        gram = _tall_gram(zeta, phi) / np.outer(scale, scale)
-        rhs = _tall_gram(zeta, target[:, None])[:, 0] / scale
+        gram = tall.gram(zeta, phi) / np.outer(scale, scale)
+        rhs = tall.gram(zeta, target[:, None])[:, 0] / scale
         theta = np.linalg.lstsq(gram, rhs, rcond=1e-13)[0] / scale
         new = _stabilised(np.concatenate([[1.0], theta[:n]]))
         d = _design(st, new, duty, 0.0)
-        rpm_model = _tall_dot(d, _lstsq(d, rpm))
+        rpm_model = tall.dot(d, tall.lstsq(d, rpm))
         cost = float(np.sum((rpm - rpm_model) ** 2))
         if cost < best[0]:
             best = (cost, new)
@@ -784,8 +526,8 @@ class Estimate:
 
 def fit_percent(rpm: np.ndarray, rpm_sim: np.ndarray) -> float:
     """NRMSE fit as tfest reports it: 100 (1 - ||rpm - rpm_sim|| / ||rpm - mean(rpm)||), %."""
-    return float(100.0 * (1.0 - np.sqrt(_sum_squares(rpm - rpm_sim)
-                                        / _sum_squares(rpm - np.mean(rpm)))))
+    return float(100.0 * (1.0 - np.sqrt(tall.sum_squares(rpm - rpm_sim)
+                                        / tall.sum_squares(rpm - np.mean(rpm)))))
 
 
 def _prefilter(n_poles: int, dt_s: float) -> np.ndarray:
@@ -823,9 +565,9 @@ def estimate(dt_s: float, duty: np.ndarray, rpm: np.ndarray, n_poles: int = 3,
     best = _refine(_Structure(n_zeros, dt_s, free=False), den0, duty, rpm)
     if initial_state == "auto":  # SRIVC with a free initial state is already near its optimum
         d = _design(free, den0, duty, float(np.mean(duty)))
-        coeffs = _lstsq(d, rpm)
-        r = rpm - _tall_dot(d, coeffs)
-        srivc_fit = _Refined(free, den0, 0.0, coeffs, _sum_squares(r), 0)
+        coeffs = tall.lstsq(d, rpm)
+        r = rpm - tall.dot(d, coeffs)
+        srivc_fit = _Refined(free, den0, 0.0, coeffs, tall.sum_squares(r), 0)
         if _bic(srivc_fit, len(rpm)) < _bic(best, len(rpm)):
             best = _refine(free, den0, duty, rpm)
     return _finish(best, duty, rpm)
@@ -850,7 +592,7 @@ def _bic(f: _Refined, samples: int) -> float:
 
 def _finish(f: _Refined, duty: np.ndarray, rpm: np.ndarray) -> Estimate:
     st, nb = f.st, f.st.n_zeros + 1
-    rpm_sim = _tall_dot(_design(st, f.den, duty, f.duty_ref), f.coeffs)
+    rpm_sim = tall.dot(_design(st, f.den, duty, f.duty_ref), f.coeffs)
     num = f.coeffs[nb - 1::-1].copy()
     cov = _covariance(st, f.den, f.duty_ref, f.coeffs, duty, rpm)
     return Estimate(num=num, den=f.den, dt_s=st.dt_s, duty_ref=f.duty_ref,
@@ -874,7 +616,7 @@ def _uncertainty(cov: np.ndarray, num: np.ndarray, den: np.ndarray) -> Uncertain
 def simulate(est: Estimate, duty: np.ndarray) -> np.ndarray:
     """The model's rpm for ``duty`` continuing the record it was fitted to (same start)."""
     st = _Structure(est.n_zeros, est.dt_s, est.initial_state == "estimate")
-    return _tall_dot(_design(st, est.den, duty, est.duty_ref), est.coeffs)
+    return tall.dot(_design(st, est.den, duty, est.duty_ref), est.coeffs)
 
 
 def compare(num: np.ndarray, den: np.ndarray, dt_s: float, duty: np.ndarray,
@@ -887,13 +629,14 @@ def compare(num: np.ndarray, den: np.ndarray, dt_s: float, duty: np.ndarray,
     num, den = np.asarray(num, float), np.asarray(den, float)
     duty_ref = float(np.mean(duty))
     d = _regressors(den, len(num) - 1, dt_s, duty, duty_ref, free=True)
-    forced = _tall_dot(d[:, :len(num)], num[::-1].copy())
+    forced = tall.dot(d[:, :len(num)], num[::-1].copy())
     rest = d[:, len(num):]
-    rpm_sim = forced + _tall_dot(rest, _lstsq(rest, rpm - forced))
+    rpm_sim = forced + tall.dot(rest, tall.lstsq(rest, rpm - forced))
     return fit_percent(rpm, rpm_sim), rpm_sim
 
 
 # ---------------------------------------------------------------- a simulated experiment
+
 
 PAPER_NUM = np.array([8.86, 0.9537])  #: the paper's G(s), rpm per unit duty
 PAPER_DEN = np.array([1.0, 1.069, 5.199, 0.5215])
