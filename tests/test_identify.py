@@ -6,7 +6,7 @@ from scipy import signal
 
 from host import identify as idf
 from host.errors import HostError
-from host.identify import sampling
+from host.identify import output_error, sampling
 
 NUM, DEN = idf.PAPER_NUM, idf.PAPER_DEN  # the paper's G(s), rpm per unit duty
 DC_GAIN = NUM[-1] / DEN[-1]
@@ -199,8 +199,8 @@ def test_numerical_trouble_in_the_search_gives_a_finite_model(log):
 
 def test_an_unusable_trial_model_is_rejected_not_raised():
     t_s, duty, rpm = prbs_run(seed=0, duration_s=10, clock_s=0.25, bits=5)
-    st = idf._Structure(1, t_s[1] - t_s[0], free=False)
+    st = output_error.Structure(1, t_s[1] - t_s[0], free=False)
     overflowing = np.array([800.0, 0.0, 0.0, 0.5])  # exp(800) = inf in A(s)
-    assert idf._trial(st, overflowing, 0.5, duty, rpm, {}) is None
+    assert output_error._trial(st, overflowing, 0.5, duty, rpm, {}) is None
     nan_data = np.where(np.arange(len(rpm)) == 7, np.nan, rpm)
-    assert idf._trial(st, np.zeros(4), 0.5, duty, nan_data, {}) is None
+    assert output_error._trial(st, np.zeros(4), 0.5, duty, nan_data, {}) is None
