@@ -7,8 +7,8 @@ rpm offset and the initial state are estimated with the model (linear parameters
 need not start in steady state.
 
 The Levenberg-Marquardt search (`refine`) runs over A(s) only: B(s), the rpm offset and the
-initial state are solved exactly at every step (variable projection), and the Jacobian is
-analytic in the modal form (`_output_jacobian`).
+initial state are solved exactly at every step (variable projection). The Jacobian is
+analytic in the modal form (`_output_jacobian`), by central differences where poles cluster.
 """
 
 from __future__ import annotations
