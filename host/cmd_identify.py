@@ -65,7 +65,7 @@ def _prepare(idf, path: Path, t_s, duty, rpm, lost):
 def _fit(idf, path: Path, record, poles: int, zeros: int, auto_order: bool):
     """The fit, with any numerical failure (scipy's "must not contain infs or NaNs", a
     singular matrix) as one line, not a traceback or numpy warnings; its causes belong to
-    host/identify.py."""
+    the host/identify package."""
     import numpy as np
 
     try:

@@ -116,7 +116,7 @@ def estimate(dt_s: float, duty: np.ndarray, rpm: np.ndarray, n_poles: int = 3,
         Orders of A and B, ``0 <= n_zeros < n_poles``.
     initial_state : {"auto", "zero", "estimate"}
         ``"zero"``: at rest, at a duty found by the fit, when the record starts; ``"estimate"``:
-        any initial state; ``"auto"``: whichever has the lower AIC.
+        any initial state; ``"auto"``: whichever has the lower BIC.
     """
     if not 0 <= n_zeros < n_poles <= MAX_POLES:
         raise HostError(f"orders: need 0 <= zeros < poles <= {MAX_POLES}, got {n_poles} poles, "
