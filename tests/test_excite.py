@@ -32,7 +32,11 @@ def test_prbs_around_40_percent_is_identifiable(tmp_path):
     assert abs(float(m["offset_duty"]) - 0.40) <= 0.02 and m["amplitude_duty"] == "0.15"
     assert float(m["duration_s"]) == pytest.approx(127 * 0.02)
     assert abs(log.t_s[-1] - 127 * 0.02) < 0.03 and m["stop_reason"] == "completed"
-    levels = np.unique(np.round(log.duty[3:], 2))  # the first rows may precede the PRBS
+    # rows taken before the board starts the PRBS, or after it ends and before the capture
+    # sees the end, hold the operating point's duty (how many depends on the machine's load)
+    on = np.nonzero(np.abs(log.duty - 0.40) > 0.1)[0]
+    assert on.size and on[0] + (len(log.duty) - 1 - on[-1]) < 0.3 * RATE_HZ
+    levels = np.unique(np.round(log.duty[on[0]:on[-1] + 1], 2))
     assert set(levels) <= {0.25, 0.26, 0.54, 0.55} and len(levels) >= 2  # 0.40 +- 0.15
     ident = run("identify", out, "-o", model, "--json")  # the default 3 poles, 1 zero
     assert ident.returncode == 0, ident.stderr
