@@ -32,8 +32,24 @@ FORMAT = "ebike-tune-model"
 VERSION = 1
 
 
+class PolesZeros:
+    """Poles and zeros (rad/s) of a transfer function held as ``num`` and ``den``,
+    coefficients of s, highest power first."""
+
+    num: tuple[float, ...] | np.ndarray
+    den: tuple[float, ...] | np.ndarray
+
+    @property
+    def poles(self) -> np.ndarray:
+        return np.roots(self.den)
+
+    @property
+    def zeros(self) -> np.ndarray:
+        return np.roots(self.num) if len(self.num) > 1 else np.array([], complex)
+
+
 @dataclass(frozen=True)
-class Model:
+class Model(PolesZeros):
     """An identified duty -> rpm transfer function and how well it fits.
 
     ``num``/``den`` are coefficients of s, highest power first, ``den[0] == 1``; time in s.
@@ -50,14 +66,6 @@ class Model:
     den_std: tuple[float, ...] | None = None
     dc_gain_std: float | None = None
     source: dict = field(default_factory=dict)
-
-    @property
-    def poles(self) -> np.ndarray:
-        return np.roots(self.den)
-
-    @property
-    def zeros(self) -> np.ndarray:
-        return np.roots(self.num) if len(self.num) > 1 else np.array([], complex)
 
     @property
     def dc_gain(self) -> float | None:

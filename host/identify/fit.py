@@ -15,6 +15,7 @@ from host.errors import HostError
 from host.identify import tall
 from host.identify.output_error import Refined, Structure, covariance, design, refine, regressors
 from host.identify.srivc import srivc
+from host.modelfile import PolesZeros
 
 MAX_POLES = 6
 
@@ -33,7 +34,7 @@ class Uncertainty:
 
 
 @dataclass(frozen=True)
-class Estimate:
+class Estimate(PolesZeros):
     """A transfer function duty -> rpm, rpm = rpm_ref + G(s) (duty - duty_ref).
 
     Attributes
@@ -64,16 +65,6 @@ class Estimate:
     uncertainty: Uncertainty | None
     evaluations: int
     coeffs: np.ndarray  #: linear parameters: b0..b_nz, rpm offset, initial-state weights
-
-    @property
-    def poles(self) -> np.ndarray:
-        """Poles, rad/s."""
-        return np.roots(self.den)
-
-    @property
-    def zeros(self) -> np.ndarray:
-        """Zeros, rad/s."""
-        return np.roots(self.num) if len(self.num) > 1 else np.array([], complex)
 
     @property
     def dc_gain(self) -> float:
