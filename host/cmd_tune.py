@@ -70,6 +70,10 @@ def _parse_bounds(text: str | None) -> firefly.Bounds | None:
 @click.option("--horizon", "horizon_s", type=float, default=10.0, show_default=True,
               help="Step length in s.")
 @click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--runs", type=click.IntRange(1, 100), default=1, show_default=True,
+              help="Firefly runs from seeds SEED, SEED+1, ...; the lowest cost is kept. The "
+                   "paper's study is one run; a few make an unlucky seed's basin unlikely "
+                   "(~0.05 s a run).")
 @click.option("--rate-hz", type=int, default=FirmwareConfig.rate_hz, show_default=True)
 @click.option("--d-filter-hz", type=int, default=FirmwareConfig.d_filter_hz, show_default=True)
 @click.option("--duty-max-pct", type=int, default=FirmwareConfig.duty_max_pct,
@@ -85,8 +89,8 @@ def _parse_bounds(text: str | None) -> firefly.Bounds | None:
 @click.option("-o", "--output", "out_path", default=None, help="Write gains.json here.")
 @click.option("--plot", "plot_path", default=None, help="Write the step responses (PNG).")
 @click.option("--json", "as_json", is_flag=True, help="Print gains.json to stdout.")
-def command(model_path, method, objective, setpoint_rpm, from_rpm, horizon_s, seed, rate_hz,
-            d_filter_hz, duty_max_pct, duty_slew_pct_per_s, delay_samples, bounds_text,
+def command(model_path, method, objective, setpoint_rpm, from_rpm, horizon_s, seed, runs,
+            rate_hz, d_filter_hz, duty_max_pct, duty_slew_pct_per_s, delay_samples, bounds_text,
             max_overshoot, out_path, plot_path, as_json):
     """Tune the speed PID for MODEL.json on the firmware's fixed-point loop."""
     bounds = _parse_bounds(bounds_text)
@@ -96,9 +100,9 @@ def command(model_path, method, objective, setpoint_rpm, from_rpm, horizon_s, se
                                    duty_slew_pct_per_s=duty_slew_pct_per_s)
     problem = _problem(model, objective, setpoint_rpm, horizon_s, config, max_overshoot,
                        from_rpm)
-    results = _run_methods(problem, method, bounds, seed, quiet=as_json)
+    results, runs_done = _run_methods(problem, method, bounds, seed, runs, quiet=as_json)
     best = min(results, key=lambda name: results[name].cost[0])
-    gains = _gains_doc(problem, results, best, model.sha256)
+    gains = _gains_doc(problem, results, best, model.sha256, runs_done)
     if out_path:
         gainsfile.write(out_path, gains)
     if plot_path:
@@ -106,7 +110,7 @@ def command(model_path, method, objective, setpoint_rpm, from_rpm, horizon_s, se
     if as_json:
         click.echo(json.dumps(gains.to_json(), indent=2))
     else:
-        _print_report(problem, results, best, model)
+        _print_report(problem, results, best, model, runs_done)
 
 
 def _problem(model: Model, objective, setpoint_rpm, horizon_s, config, max_overshoot,
@@ -138,8 +142,9 @@ def _problem(model: Model, objective, setpoint_rpm, horizon_s, config, max_overs
     return problem
 
 
-def _run_methods(problem, method, bounds, seed, quiet) -> dict[str, tuning.Evaluation]:
-    results = {}
+def _run_methods(problem, method, bounds, seed, runs, quiet):
+    """Each method's evaluation, and the firefly's runs as {seed: cost} (empty without it)."""
+    results, costs = {}, {}
     try:
         if method in ("zn", "all"):
             _, z = tuning.ziegler_nichols(problem, "pid")
@@ -149,14 +154,19 @@ def _run_methods(problem, method, bounds, seed, quiet) -> dict[str, tuning.Evalu
                                                           record=True)
         if method in ("firefly", "all"):
             settings = firefly.Settings()
-            with click.progressbar(length=settings.generations + 1, label="firefly",
+            found = {}
+            with click.progressbar(length=runs * (settings.generations + 1), label="firefly",
                                    file=None if not quiet else _Null()) as bar:
-                res = tuning.tune_firefly(problem, bounds, settings, seed,
-                                          progress=lambda done, total: bar.update(1))
-            results["firefly"] = tuning.evaluate(problem, res.gains[None, :], record=True)
+                for s in range(seed, seed + runs):
+                    found[s] = tuning.tune_firefly(problem, bounds, settings, s,
+                                                   progress=lambda done, total: bar.update(1))
+            costs = {s: r.cost for s, r in found.items()}
+            kept = min(costs, key=costs.get)
+            results["firefly"] = tuning.evaluate(problem, found[kept].gains[None, :],
+                                                 record=True)
     except ValueError as exc:
         raise HostError(f"cannot tune: {exc}") from exc
-    return results
+    return results, costs
 
 
 class _Null:
@@ -167,7 +177,7 @@ class _Null:
         pass
 
 
-def _gains_doc(problem, results, best, sha) -> gainsfile.Gains:
+def _gains_doc(problem, results, best, sha, runs: dict) -> gainsfile.Gains:
     methods = {}
     for name, ev in results.items():
         row = ev.metrics.row(0)
@@ -179,12 +189,14 @@ def _gains_doc(problem, results, best, sha) -> gainsfile.Gains:
     objective = {"name": problem.objective, "horizon_s": problem.horizon_s,
                  "setpoint_rpm": problem.setpoint_rpm, "from_rpm": problem.from_rpm,
                  "units": closedloop.OBJECTIVES[problem.objective]}
+    if runs:  # which firefly run the gains are, so that `host tune --seed` repeats it
+        objective.update(firefly_seed=min(runs, key=runs.get), firefly_runs=len(runs))
     c = problem.config
     return gainsfile.Gains(int(q[0]), int(q[1]), int(q[2]), best, c.rate_hz, c.d_filter_hz,
                            objective, sha, methods, c.duty_max_pct, c.duty_slew_pct_per_s)
 
 
-def _print_report(problem, results, best, model) -> None:
+def _print_report(problem, results, best, model, runs: dict) -> None:
     cont = zn.continuous_ultimate(model.num, model.den)
     ult = zn.discrete_ultimate(problem.plant, problem.config.delay_samples)
     c = problem.config
@@ -211,6 +223,10 @@ def _print_report(problem, results, best, model) -> None:
         mark = "*" if name == best else " "
         click.echo(f"{name + mark:>18}  " + "  ".join(f"{v:>11.4g}" for v in cells))
     click.echo(f"* chosen: {best} (lowest cost = {problem.objective} x constraint penalties)")
+    if len(runs) > 1:
+        kept = min(runs, key=runs.get)
+        click.echo(f"firefly: {len(runs)} runs, seeds {min(runs)}..{max(runs)}, costs "
+                   + " ".join(f"{c:.4g}" for c in runs.values()) + f"; kept seed {kept}")
 
 
 def _step_text(problem) -> str:

@@ -138,3 +138,21 @@ def test_a_file_from_before_the_duty_limit_was_recorded_still_reads(motor_model,
     assert g.duty_max_pct is None and g.duty_slew_pct_per_s is None
     gainsfile.write(path, g)  # and writes back as it was
     assert json.loads(path.read_text()) == doc
+
+
+def test_several_firefly_runs_keep_the_lowest_cost_and_record_its_seed(motor_model, capsys):
+    from host import closedloop, firefly, tuning
+    from host.cmd_tune import _problem
+
+    assert main(["tune", motor_model, "--method", "firefly", "--setpoint", "200", "--horizon",
+                 "3", "--seed", "4", "--runs", "3", "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    problem = _problem(MOTOR, "itae", 200.0, 3.0, closedloop.LoopConfig(), 10.0)
+    costs = {s: tuning.tune_firefly(problem, None, firefly.Settings(), s).cost
+             for s in (4, 5, 6)}
+    kept = min(costs, key=costs.get)
+    assert doc["objective"]["firefly_seed"] == kept and doc["objective"]["firefly_runs"] == 3
+    assert doc["methods"]["firefly"]["itae"] == pytest.approx(costs[kept], rel=1e-12)
+    assert main(["tune", motor_model, "--method", "zn", "--json"]) == 0
+    assert "firefly_seed" not in json.loads(capsys.readouterr().out)["objective"]
+    assert main(["tune", motor_model, "--runs", "0"]) != 0
