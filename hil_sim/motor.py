@@ -79,9 +79,7 @@ class MotorParams:
                at_least_zero=("i_regen_max_a", "b_nm_s_per_rad", "coulomb_nm"))
         if not 0.0 <= self.dead_band_duty < 1.0:
             raise ValueError(f"dead_band_duty must be in [0, 1), not {self.dead_band_duty!r}")
-        if isinstance(self.pole_pairs, bool) or not isinstance(self.pole_pairs, int) or (
-                self.pole_pairs < 1):
-            raise ValueError(f"pole_pairs must be a whole number >= 1, not {self.pole_pairs!r}")
+        check_pole_pairs(self.pole_pairs)
 
     @property
     def kt_nm_per_a(self):
@@ -444,3 +442,9 @@ def _check(params, positive=(), at_least_zero=(), finite=()):
             raise ValueError(f"{name} must be > 0, not {v!r}")
         if name in at_least_zero and v < 0:
             raise ValueError(f"{name} must be >= 0, not {v!r}")
+
+
+def check_pole_pairs(pole_pairs):
+    """ValueError unless a whole number >= 1 (the motor's and the paper plant's halls)."""
+    if isinstance(pole_pairs, bool) or not isinstance(pole_pairs, int) or pole_pairs < 1:
+        raise ValueError(f"pole_pairs must be a whole number >= 1, not {pole_pairs!r}")

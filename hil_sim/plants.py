@@ -22,7 +22,7 @@ import numpy as np
 
 from hil_sim.expsum import ExpSum
 from hil_sim.halls import TWO_PI, HallSensors
-from hil_sim.motor import Motor, MotorParams, RoadLoad
+from hil_sim.motor import Motor, MotorParams, RoadLoad, check_pole_pairs
 
 # The paper's G(s) = (8.86 s + 0.9537) / (s^3 + 1.069 s^2 + 5.199 s + 0.5215).
 PAPER_NUM = (8.86, 0.9537)
@@ -80,8 +80,7 @@ class PaperPlant:
     """
 
     def __init__(self, halls=None, pole_pairs=23, theta_e0_rad=0.0, max_substep_us=5000):
-        if isinstance(pole_pairs, bool) or not isinstance(pole_pairs, int) or pole_pairs < 1:
-            raise ValueError(f"pole_pairs must be a whole number >= 1, not {pole_pairs!r}")
+        check_pole_pairs(pole_pairs)
         self.halls = halls or HallSensors()
         self.pole_pairs = pole_pairs
         poles = np.roots(PAPER_DEN)

@@ -7,6 +7,7 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import click
 import numpy as np
@@ -100,9 +101,9 @@ def command(model_path, method, objective, setpoint_rpm, from_rpm, horizon_s, se
                                    duty_slew_pct_per_s=duty_slew_pct_per_s)
     problem = _problem(model, objective, setpoint_rpm, horizon_s, config, max_overshoot,
                        from_rpm)
-    results, runs_done = _run_methods(problem, method, bounds, seed, runs, quiet=as_json)
+    results, ff_runs = _run_methods(problem, method, bounds, seed, runs, quiet=as_json)
     best = min(results, key=lambda name: results[name].cost[0])
-    gains = _gains_doc(problem, results, best, model.sha256, runs_done)
+    gains = _gains_doc(problem, results, best, model.sha256, ff_runs)
     if out_path:
         gainsfile.write(out_path, gains)
     if plot_path:
@@ -110,7 +111,7 @@ def command(model_path, method, objective, setpoint_rpm, from_rpm, horizon_s, se
     if as_json:
         click.echo(json.dumps(gains.to_json(), indent=2))
     else:
-        _print_report(problem, results, best, model, runs_done)
+        _print_report(problem, results, best, model, ff_runs)
 
 
 def _problem(model: Model, objective, setpoint_rpm, horizon_s, config, max_overshoot,
@@ -142,9 +143,16 @@ def _problem(model: Model, objective, setpoint_rpm, horizon_s, config, max_overs
     return problem
 
 
+class FireflyRuns(NamedTuple):
+    """The firefly's runs: cost per seed, and the seed whose gains were kept (lowest cost)."""
+
+    costs: dict[int, float]
+    kept_seed: int
+
+
 def _run_methods(problem, method, bounds, seed, runs, quiet):
-    """Each method's evaluation, and the firefly's runs as {seed: cost} (empty without it)."""
-    results, costs = {}, {}
+    """Each method's evaluation, and the firefly's `FireflyRuns` (None without it)."""
+    results, ff_runs = {}, None
     try:
         if method in ("zn", "all"):
             _, z = tuning.ziegler_nichols(problem, "pid")
@@ -161,12 +169,12 @@ def _run_methods(problem, method, bounds, seed, runs, quiet):
                     found[s] = tuning.tune_firefly(problem, bounds, settings, s,
                                                    progress=lambda done, total: bar.update(1))
             costs = {s: r.cost for s, r in found.items()}
-            kept = min(costs, key=costs.get)
-            results["firefly"] = tuning.evaluate(problem, found[kept].gains[None, :],
+            ff_runs = FireflyRuns(costs, min(costs, key=costs.get))
+            results["firefly"] = tuning.evaluate(problem, found[ff_runs.kept_seed].gains[None, :],
                                                  record=True)
     except ValueError as exc:
         raise HostError(f"cannot tune: {exc}") from exc
-    return results, costs
+    return results, ff_runs
 
 
 class _Null:
@@ -177,7 +185,7 @@ class _Null:
         pass
 
 
-def _gains_doc(problem, results, best, sha, runs: dict) -> gainsfile.Gains:
+def _gains_doc(problem, results, best, sha, ff_runs: FireflyRuns | None) -> gainsfile.Gains:
     methods = {}
     for name, ev in results.items():
         row = ev.metrics.row(0)
@@ -189,14 +197,14 @@ def _gains_doc(problem, results, best, sha, runs: dict) -> gainsfile.Gains:
     objective = {"name": problem.objective, "horizon_s": problem.horizon_s,
                  "setpoint_rpm": problem.setpoint_rpm, "from_rpm": problem.from_rpm,
                  "units": closedloop.OBJECTIVES[problem.objective]}
-    if runs:  # which firefly run the gains are, so that `host tune --seed` repeats it
-        objective.update(firefly_seed=min(runs, key=runs.get), firefly_runs=len(runs))
+    if ff_runs:  # which firefly run the gains are, so that `host tune --seed` repeats it
+        objective.update(firefly_seed=ff_runs.kept_seed, firefly_runs=len(ff_runs.costs))
     c = problem.config
     return gainsfile.Gains(int(q[0]), int(q[1]), int(q[2]), best, c.rate_hz, c.d_filter_hz,
                            objective, sha, methods, c.duty_max_pct, c.duty_slew_pct_per_s)
 
 
-def _print_report(problem, results, best, model, runs: dict) -> None:
+def _print_report(problem, results, best, model, ff_runs: FireflyRuns | None) -> None:
     cont = zn.continuous_ultimate(model.num, model.den)
     ult = zn.discrete_ultimate(problem.plant, problem.config.delay_samples)
     c = problem.config
@@ -223,10 +231,11 @@ def _print_report(problem, results, best, model, runs: dict) -> None:
         mark = "*" if name == best else " "
         click.echo(f"{name + mark:>18}  " + "  ".join(f"{v:>11.4g}" for v in cells))
     click.echo(f"* chosen: {best} (lowest cost = {problem.objective} x constraint penalties)")
-    if len(runs) > 1:
-        kept = min(runs, key=runs.get)
-        click.echo(f"firefly: {len(runs)} runs, seeds {min(runs)}..{max(runs)}, costs "
-                   + " ".join(f"{c:.4g}" for c in runs.values()) + f"; kept seed {kept}")
+    if ff_runs and len(ff_runs.costs) > 1:
+        costs = ff_runs.costs
+        click.echo(f"firefly: {len(costs)} runs, seeds {min(costs)}..{max(costs)}, costs "
+                   + " ".join(f"{c:.4g}" for c in costs.values())
+                   + f"; kept seed {ff_runs.kept_seed}")
 
 
 def _step_text(problem) -> str:
