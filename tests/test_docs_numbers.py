@@ -42,7 +42,7 @@ QUOTES = [
     (" {} new, 0 corrupt**", ("safety", "power_cuts", "new"), "{}"),
     ("new, {} corrupt**", ("safety", "power_cuts", "corrupt"), "{}"),
     ("bench: **{}\n  captures,", ("safety", "capture_losses", "captures"), "{}"),
-    ("**10⁶ frames** (28 MB): {} accepted", ("safety", "fuzz", "expected", "frames_ok"),
+    ("MB): {} accepted", ("safety", "fuzz", "expected", "frames_ok"),
      "group"),
     ("accepted, {} bad CRC", ("safety", "fuzz", "expected", "bad_crc"), "group"),
     ("its\n  App ({} s,", ("safety", "fuzz", "micropython_app", "wall_s"), "{:g}"),
