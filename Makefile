@@ -28,7 +28,7 @@ $(WASM_MP):
 	    @micropython/micropython-webassembly-pyscript@1.27.0; \
 	else echo "npm not found: the 32-bit MicroPython tests will be skipped"; fi
 
-# The dashboard's browser test (tests/test_dashboard.py) drives the system's Chromium through
+# The dashboard's browser test (tests/board/test_dashboard.py) drives the system's Chromium through
 # Playwright (the dev extra). Installed from Debian's packages when missing and running as root;
 # otherwise that test skips with a message.
 chromium:

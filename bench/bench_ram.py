@@ -90,7 +90,7 @@ def _parse(out: str, board: str | None = None) -> dict:
 
 def staged(dest: pathlib.Path, board: str = "sil", mpy: bool = True) -> pathlib.Path:
     """The firmware package as `host flash` installs it (.mpy: bytecode, the same on any port)."""
-    from host import flash
+    from host.board import flash
 
     flash.stage(board, dest, mpy=mpy)
     return dest

@@ -1,6 +1,6 @@
 """Safety in bulk: power cuts inside gains saves, the port lost during captures, fuzzed frames
 through the firmware's parser in MicroPython and the host's decoder, and the failsafe reaction
-times tests/test_failsafe_sil.py measures on the emulator (the silent host in every mode).
+times tests/sil/test_failsafe_sil.py measures on the emulator (the silent host in every mode).
 docs/safety.md quotes the numbers.
 """
 
@@ -90,12 +90,12 @@ def _fuzz() -> dict:
 
 
 def _reaction_times() -> dict:
-    """The `[safety] name: value unit` lines tests/test_failsafe_sil.py prints, and the
+    """The `[safety] name: value unit` lines tests/sil/test_failsafe_sil.py prints, and the
     silent-host reaction per mode (idle, speed, each test, relay, e-stop) gathered."""
     from test_failsafe_sil import SILENT_MODES
 
     done = subprocess.run([sys.executable, "-m", "pytest", "-q", "-s", "-p", "no:cacheprovider",
-                           "tests/test_failsafe_sil.py"], cwd=ROOT, capture_output=True,
+                           "tests/sil/test_failsafe_sil.py"], cwd=ROOT, capture_output=True,
                           text=True, timeout=600)
     found = re.findall(r"^\[safety\] (.+): ([-0-9.e]+) (\S+)$", done.stdout, re.M)
     silent = {m[1]: float(value) for name, value, _ in found

@@ -1,7 +1,7 @@
 """`host tune`'s search against scipy DE over 40 seeds, and the paper's single run.
 
 * reliability (`_reliability`): on every plant of PLANTS, seeds 0-39, `host tune`'s search
-  (``firefly.Settings()``: three Table 1 swarms and a CMA-ES polish) on `tuning.Problem`'s
+  (``firefly.Settings()``: three Table 1 swarms and a CMA-ES polish) on `engine.Problem`'s
   default objective, against scipy's differential_evolution given the same evaluation budget
   and against the paper's single run (``Settings.table1()``): median and 90th percentile of
   the best cost, same-seed wins, time per search.  The settings were chosen on TUNING_PLANTS
@@ -35,7 +35,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy import optimize
 
-from host import closedloop, discrete, firefly, tuning
+from host.tuning import closedloop, discrete, engine, firefly
 
 SEEDS = range(5)
 WARM_RUNS = 5
@@ -88,14 +88,14 @@ SEEDS_40 = range(40)
 TUNING_SEEDS = range(1000, 1040)
 
 
-def _problem(plant: Plant = PLANTS["motor"]) -> tuning.Problem:
-    """The step `host tune` scores by default (`tuning.Problem`'s defaults) on ``plant``."""
+def _problem(plant: Plant = PLANTS["motor"]) -> engine.Problem:
+    """The step `host tune` scores by default (`engine.Problem`'s defaults) on ``plant``."""
     config = closedloop.LoopConfig(delay_samples=plant.delay_samples)
     discrete_plant = discrete.discretise(plant.num, plant.den, config.rate_hz)
-    return tuning.Problem(discrete_plant, config, setpoint_rpm=plant.setpoint_rpm)
+    return engine.Problem(discrete_plant, config, setpoint_rpm=plant.setpoint_rpm)
 
 
-def _plain_python_s(problem: tuning.Problem, q23: np.ndarray) -> float:
+def _plain_python_s(problem: engine.Problem, q23: np.ndarray) -> float:
     """Seconds per candidate of the loop and its figures as plain Python."""
     sg = closedloop.swarm_gains(q23[:, 0], q23[:, 1], q23[:, 2], problem.config)
     t0 = time.perf_counter()
@@ -104,7 +104,7 @@ def _plain_python_s(problem: tuning.Problem, q23: np.ndarray) -> float:
     return (time.perf_counter() - t0) / len(q23)
 
 
-def _python_control_itae(problem: tuning.Problem, gains) -> float:
+def _python_control_itae(problem: engine.Problem, gains) -> float:
     import control
 
     s = control.tf("s")
@@ -116,14 +116,14 @@ def _python_control_itae(problem: tuning.Problem, gains) -> float:
     return float(np.trapezoid(t * np.abs(1.0 - y), t))
 
 
-def _unit_cost(problem: tuning.Problem, bounds: firefly.Bounds):
+def _unit_cost(problem: engine.Problem, bounds: firefly.Bounds):
     """The tuner's cost on points of [0, 1]^3 (rows), with an evaluation counter."""
     count = [0]
 
     def cost(unit: np.ndarray) -> np.ndarray:
         unit = np.atleast_2d(unit)
         count[0] += len(unit)
-        return tuning.evaluate(problem, bounds.to_gains(unit)).cost
+        return engine.evaluate(problem, bounds.to_gains(unit)).cost
 
     return cost, count
 
@@ -185,13 +185,13 @@ def _others() -> dict:
     return found
 
 
-def _quality(tag: str, problem: tuning.Problem) -> dict:
+def _quality(tag: str, problem: engine.Problem) -> dict:
     """The paper's configuration (Table 1, one run) against the other optimisers at its
     budget, 5 seeds."""
-    bounds = tuning.default_bounds(problem)
+    bounds = engine.default_bounds(problem)
     table1 = firefly.Settings.table1()
     reference = firefly.Settings(reference=True, alpha_final_fraction=0.1)
-    costs = {name: [tuning.tune_firefly(problem, settings=run, seed=s).cost for s in SEEDS]
+    costs = {name: [engine.tune_firefly(problem, settings=run, seed=s).cost for s in SEEDS]
              for name, run in (("firefly_table1", table1), ("firefly_fa_ndim_moves", reference))}
     for name, fn in _others().items():
         costs[name] = [fn(problem, bounds, s) for s in SEEDS]
@@ -203,17 +203,17 @@ def _p90(values) -> float:
     return float(np.percentile(values, 90))
 
 
-def _reliability(tag: str, problem: tuning.Problem) -> dict:
+def _reliability(tag: str, problem: engine.Problem) -> dict:
     """`host tune`'s search (``Settings()``) against scipy DE at the same evaluation budget,
     and the paper's single run, over SEEDS_40: median, 90th percentile, time per search."""
-    bounds = tuning.default_bounds(problem)
+    bounds = engine.default_bounds(problem)
     budget = firefly.Settings().evaluations
     runs: dict[str, list[float]] = {"firefly": [], "firefly_table1": [], "scipy_de": []}
     seconds: dict[str, list[float]] = {name: [] for name in runs}
     wins = 0
     searches = {
-        "firefly": lambda seed: tuning.tune_firefly(problem, seed=seed).cost,
-        "firefly_table1": lambda seed: tuning.tune_firefly(
+        "firefly": lambda seed: engine.tune_firefly(problem, seed=seed).cost,
+        "firefly_table1": lambda seed: engine.tune_firefly(
             problem, settings=firefly.Settings.table1(), seed=seed).cost,
         "scipy_de": lambda seed: _de_best(problem, bounds, seed, budget)}
     for seed in SEEDS_40:
@@ -237,12 +237,12 @@ def _reliability(tag: str, problem: tuning.Problem) -> dict:
     return out
 
 
-def _timing(problem: tuning.Problem) -> dict:
+def _timing(problem: engine.Problem) -> dict:
     """`host tune`'s search and the paper's single run, warm, alternately (median of
     WARM_RUNS each; wall and CPU time, the machine being shared)."""
     default, table1 = firefly.Settings(), firefly.Settings.table1()
     t0 = time.perf_counter()
-    tuning.tune_firefly(problem, settings=table1, seed=0)
+    engine.tune_firefly(problem, settings=table1, seed=0)
     first_s = time.perf_counter() - t0
     wall: dict[str, list[float]] = {"default": [], "table1": []}
     cpu: dict[str, list[float]] = {"default": [], "table1": []}
@@ -250,7 +250,7 @@ def _timing(problem: tuning.Problem) -> dict:
     for _ in range(WARM_RUNS):
         for name, settings in (("default", default), ("table1", table1)):
             t0, c0 = time.perf_counter(), time.process_time()
-            found[name] = tuning.tune_firefly(problem, settings=settings, seed=0)
+            found[name] = engine.tune_firefly(problem, settings=settings, seed=0)
             wall[name].append(time.perf_counter() - t0)
             cpu[name].append(time.process_time() - c0)
     warm_s = statistics.median(wall["table1"])
@@ -258,8 +258,8 @@ def _timing(problem: tuning.Problem) -> dict:
     default_s = statistics.median(wall["default"])
 
     rng = np.random.default_rng(1)
-    sample = tuning.default_bounds(problem).to_gains(rng.random((4, 3)))
-    plain_runs = [_plain_python_s(problem, tuning.quantise(sample)) for _ in range(PLAIN_RUNS)]
+    sample = engine.default_bounds(problem).to_gains(rng.random((4, 3)))
+    plain_runs = [_plain_python_s(problem, engine.quantise(sample)) for _ in range(PLAIN_RUNS)]
     plain_s = statistics.median(plain_runs)
     _python_control_itae(problem, sample[0])  # imports control: not part of a candidate
     t0 = time.perf_counter()
@@ -311,7 +311,7 @@ def raw_units_last_improvement(seed: int = 0) -> int:
     span2 = float(np.mean((hi - lo) ** 2))
     # gamma 0.5 in gain units is gamma * span^2 in the unit space (r_raw^2 = span^2 r_unit^2)
     settings = firefly.Settings(gamma=0.5 * span2, alpha_final_fraction=1.0, reference=True)
-    return firefly.minimise(lambda g: tuning.evaluate(problem, g).cost, bounds, settings,
+    return firefly.minimise(lambda g: engine.evaluate(problem, g).cost, bounds, settings,
                             seed).last_improvement
 
 
@@ -331,7 +331,7 @@ def run() -> dict:
     out["all_plants_firefly_median_no_worse_than_scipy_de"] = all(
         out[f"{tag}_firefly_median_over_scipy_de"] <= 1.0 for tag in PLANTS)
     out["scipy_de_budget_evaluations"] = firefly.Settings().evaluations
-    out["cost_units"] = "tuning.Problem's default objective (x constraint penalties)"
+    out["cost_units"] = "engine.Problem's default objective (x constraint penalties)"
     missing = {"niapy_fa", "mealpy_ffa"} - set(_others())
     if missing:
         out["not_run"] = f"{', '.join(sorted(missing))}: not importable from {OPT_DIR}"

@@ -10,8 +10,8 @@
 # then put only firmware/main.py on the board, as /main.py, and no /firmware folder: modules on
 # the file system come first on sys.path and would shadow the frozen ones (`host flash`
 # installs them, so do not use it on a frozen image). The pins (boards/<board>_pins.py) are
-# frozen too: edit them before building. The files are those `host flash` copies (host/flash.py
-# board_sources; tests/test_ram.py checks the two agree).
+# frozen too: edit them before building. The files are those `host flash` copies
+# (host/board/flash.py board_sources; tests/test_ram.py checks the two agree).
 #
 # Executed by MicroPython's tools/manifestfile.py, which defines options and package.
 

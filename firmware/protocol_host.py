@@ -2,7 +2,7 @@
 
 The names of message types and errors, the command packer, the reply unpacker and the
 reference COBS coder run on the host (and in the tests, under MicroPython too), never on the
-board: `host flash` does not copy this file (host/flash.py HOST_ONLY) and firmware/manifest.py
+board: `host flash` does not copy this file (host/board/flash.py HOST_ONLY) and firmware/manifest.py
 does not freeze it, so they cost the board's heap nothing (docs/firmware.md, "RAM"). Host code
 imports this module in place of `firmware.protocol`:
 

@@ -191,7 +191,7 @@ def steps_plot(out: pathlib.Path, methods: list[str], tag: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from host.runlog import read_run
+    from host.files.runlog import read_run
 
     fig, (ax, ax_duty) = plt.subplots(2, 1, sharex=True, figsize=(8, 6),
                                       gridspec_kw={"height_ratios": [3, 1]})
@@ -219,8 +219,8 @@ def bode(out: pathlib.Path, gains: dict, methods: list[str]) -> None:
 
     from firmware.fixedpoint import gain_to_q23
     from firmware.pid import coefficients
-    from host import discrete
-    from host.modelfile import read_model
+    from host.files.modelfile import read_model
+    from host.tuning import discrete
 
     model = read_model(out / "model.json")
     rate_hz, d_filter_hz = gains["rate_hz"], gains["d_filter_hz"]

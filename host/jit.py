@@ -1,9 +1,9 @@
 """numba's ``njit`` when it is installed, the plain Python function when it is not.
 
-The tuner's inner loops (`host.closedloop`, `host.discrete`) are written once, as scalar
-code that is valid Python and valid numba.  Compiled, a firefly run takes a fraction of a
+The tuner's inner loops (`host.tuning.closedloop`, `host.tuning.discrete`) are written once, as
+scalar code that is valid Python and valid numba.  Compiled, a firefly run takes a fraction of a
 second; as plain Python (`plain`) the same code gives the same numbers, some hundred times
-slower: `host.closedloop`'s reference driver run so is the benchmark's baseline.
+slower: `host.tuning.closedloop`'s reference driver run so is the benchmark's baseline.
 
 Integer semantics match: numba's int64 ``>>`` floors and ``&`` is two's complement on
 negatives, as Python ints do, and the firmware keeps every value inside +-2**30.

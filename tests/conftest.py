@@ -1,7 +1,7 @@
 """Shared test set-up: the import path and the MicroPython runner plugin (tests/mp/mpplugin.py).
 
 Tests import with ``--import-mode=importlib`` (pyproject.toml), so a host test and a firmware
-test may share a basename (tests/test_excite.py, tests/firmware/test_excite.py). The folders
+test may share a basename (tests/cli/test_excite.py, tests/firmware/test_excite.py). The folders
 tests import from go on sys.path here, explicitly: the repository root (``tests.peer``),
 tests/ (``silhelp``), tests/firmware (``heap``, as MicroPython sees it) and tests/mp (the plugin).
 """

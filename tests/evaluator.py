@@ -1,9 +1,10 @@
 """An evaluator of the board's speed loop that shares no code with the tuner.
 
-Tests judge the tuner's gains here, so nothing comes from `host.closedloop`, `host.discrete`
-or `host.tuning`: the plant is sampled by python-control, the controller is written out in
-floating point from the equations in `firmware.pid`'s docstring, and the margins, the peak
-sensitivity and the noise gain come from python-control's discrete transfer functions.
+Tests judge the tuner's gains here, so nothing comes from `host.tuning.closedloop`,
+`host.tuning.discrete` or `host.tuning.engine`: the plant is sampled by python-control, the
+controller is written out in floating point from the equations in `firmware.pid`'s docstring, and
+the margins, the peak sensitivity and the noise gain come from python-control's discrete transfer
+functions.
 
 The loop, at ``rate_hz`` (period dt), around an operating point (``op_rpm`` at the duty
 ``op_rpm / G(0)``):

@@ -1,4 +1,4 @@
-"""A serial port object whose far end is a scripted board, for `host.link.Link(ser=...)`.
+"""A serial port object whose far end is a scripted board, for `host.board.link.Link(ser=...)`.
 
 The board decodes the host's commands with the real `firmware.protocol` and answers each with
 what ``answer(ftype, seq, values)`` returns: a list of (delay_s, wire bytes), each delivered

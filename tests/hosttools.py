@@ -9,7 +9,7 @@ import subprocess
 import sys
 from types import SimpleNamespace
 
-from host import gainsfile
+from host.files import gainsfile
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 

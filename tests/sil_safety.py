@@ -1,9 +1,9 @@
 """Helpers for the safety tests on the emulator: the real firmware scripted in simulated time.
 
-A `Session` drives an `Emulator` without its thread (`host_send` + `run_for`), as a host would:
-it streams extended telemetry, holds a setpoint with a ping every `HEARTBEAT_S` (host/link.py's
-heartbeat) and keeps every reply by sequence number.  `frames(sim)` turns what the board sent
-into telemetry rows stamped with board time (which is simulated time: the board boots at 0).
+A `Session` drives an `Emulator` without its thread (`host_send` + `run_for`), as a host would: it
+streams extended telemetry, holds a setpoint with a ping every `HEARTBEAT_S` (host/board/link.py's
+heartbeat) and keeps every reply by sequence number.  `frames(sim)` turns what the board sent into
+telemetry rows stamped with board time (which is simulated time: the board boots at 0).
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from firmware import protocol_host as p
 from firmware.fixedpoint import RPM_ONE
 from hil_sim.emulator import Emulator
 
-HEARTBEAT_S = 0.25  # host/link.py pings this often while a port is open
+HEARTBEAT_S = 0.25  # host/board/link.py pings this often while a port is open
 _EXT = p.MESSAGE[p.T_TELEM_EXT][0]
 _NAK = p.MESSAGE[p.T_NAK][0]
 
@@ -118,7 +118,7 @@ class Session:
 
 def conn_id(sim: Emulator, seq: int = 0xFE) -> int:
     """The board's present connection id, from a ping answered within a few periods: what a
-    command that can start the motor must carry (host/link.py adds it the same way)."""
+    command that can start the motor must carry (host/board/link.py adds it the same way)."""
     found: list[int] = []
 
     def on_frame(ftype: int, rseq: int, payload: memoryview) -> None:
@@ -228,7 +228,7 @@ def capture_with_loss(out_path, loss: str, after_s: float, seed: int = 1) -> dic
 
     from hosttools import run
 
-    from host.runlog import read_run
+    from host.files.runlog import read_run
 
     sim = Emulator(seed=seed, speed=4.0).start()
     actions = {"link cut": lambda: sim.link_cut(True), "power cut": lambda: sim.power_cut(),

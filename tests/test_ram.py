@@ -24,7 +24,7 @@ from firmware import protocol_host as p
 from firmware.fixedpoint import gain_to_q23, rpm_to_q4
 from firmware.hall import FORWARD_SEQUENCE
 from hil_sim.firmware_proc import find_micropython
-from host import flash
+from host.board import flash
 
 HEAP = "100K"
 MARGIN = flash.HEAP_MARGIN  # the free heap `host flash` wants to see after boot

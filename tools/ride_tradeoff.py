@@ -3,8 +3,8 @@
     python -m tools.ride_tradeoff [--out docs/ride-tradeoff.png]
 
 On the training plants that chose the ride's weights (`PLANTS`: not the benchmark's plants,
-not the held-out plants of tests/test_tune_ride.py), the firefly tunes the ride objective at
-hill weights 0.1 .. 10 (x the default, `tuning.HILL_WEIGHT`) under Ms limits 1.3 .. 2.0, and
+not the held-out plants of tests/tuning/test_tune_ride.py), the firefly tunes the ride objective at
+hill weights 0.1 .. 10 (x the default, `engine.HILL_WEIGHT`) under Ms limits 1.3 .. 2.0, and
 the SIMC and AMIGO sets are marked.  Each point is one tuned set's (step ITAE, hill IAE).
 Prints the points as a table too.
 """
@@ -15,7 +15,7 @@ import argparse
 
 import numpy as np
 
-from host import closedloop, discrete, rules, tuning
+from host.tuning import closedloop, discrete, engine, rules
 
 PLANTS = {  # duty -> rpm, DC gain 400, loop delay samples
     "lag 0.4 s + 0.03 s": ([400.0], np.polymul([0.4, 1], [0.03, 1]), 1),
@@ -29,13 +29,13 @@ MS_LIMITS = (1.3, 1.5, 1.7, 2.0)
 HORIZON_S = 5.0
 
 
-def problem(num, den, delay, max_ms, hill_weight) -> tuning.Problem:
+def problem(num, den, delay, max_ms, hill_weight) -> engine.Problem:
     config = closedloop.LoopConfig(delay_samples=delay)
     plant = discrete.discretise(num, den, config.rate_hz)
-    noise = tuning.hall_noise_rpm(200.0, 23, 6, 20.0)
-    return tuning.Problem(plant, config, 210.0, HORIZON_S, "ride", from_rpm=200.0,
-                          limits=tuning.Limits(max_ms=max_ms),
-                          ride=tuning.Ride(noise_rpm=noise, hill_weight=hill_weight))
+    noise = engine.hall_noise_rpm(200.0, 23, 6, 20.0)
+    return engine.Problem(plant, config, 210.0, HORIZON_S, "ride", from_rpm=200.0,
+                          limits=engine.Limits(max_ms=max_ms),
+                          ride=engine.Ride(noise_rpm=noise, hill_weight=hill_weight))
 
 
 def main() -> None:
@@ -54,9 +54,9 @@ def main() -> None:
         for max_ms in MS_LIMITS:
             pts = []
             for w in HILL_WEIGHTS:
-                p = problem(num, den, delay, max_ms, w * tuning.HILL_WEIGHT)
-                found = tuning.search(p, seed=0).result
-                ev = tuning.evaluate(p, found.gains[None, :])
+                p = problem(num, den, delay, max_ms, w * engine.HILL_WEIGHT)
+                found = engine.search(p, seed=0).result
+                ev = engine.evaluate(p, found.gains[None, :])
                 r = ev.row(0)
                 pts.append((r["itae"], r["hill_iae_rpm_s"]))
                 print(f"{name:>34} {max_ms:>5.2g} {w:>6.2g} {r['kp']:>9.4g} {r['ki']:>9.4g} "
@@ -65,9 +65,9 @@ def main() -> None:
             x, y = np.array(pts).T
             ax.plot(x, y, "o-", label=f"ride, Ms <= {max_ms:g}")
             ax.annotate("w=1", (x[2], y[2]), fontsize="x-small")
-        p = problem(num, den, delay, 1.7, tuning.HILL_WEIGHT)
+        p = problem(num, den, delay, 1.7, engine.HILL_WEIGHT)
         base = rules.baselines(num, den, rules.loop_dead_time_s(delay, p.config.rate_hz))
-        ev = tuning.evaluate(p, np.array([[g.kp, g.ki, g.kd] for g in base]), full=True)
+        ev = engine.evaluate(p, np.array([[g.kp, g.ki, g.kd] for g in base]), full=True)
         for j, g in enumerate(base):
             ax.plot(ev.metrics.itae[j], ev.hill.iae_rpm_s[j], "k^" if ev.feasible[j] else "kx")
             ax.annotate(f"{g.rule} (Ms {ev.margins.ms[j]:.2g})",

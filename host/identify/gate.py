@@ -24,7 +24,7 @@ from host.identify.identification import Identification
 FIT_MIN_PERCENT = 90.0
 CLOSED_LOOP_R2 = 0.5  # of the duty's changes explained by the speed as a PID would use it
 EXCITATION_MIN_RATIO = 5.0  # the response's std over the rpm noise's (14 dB)
-COMPLETED = "completed"  # host.capture's stop_reason of a capture that ran to its end
+COMPLETED = "completed"  # host.board.capture's stop_reason of a capture that ran to its end
 
 
 def check(result: Identification, meta: Mapping[str, str],

@@ -185,7 +185,7 @@ class Rig:
         return self.reply(ftype, seq, max_steps)
 
     def with_conn_id(self, ftype, values):
-        """values + the board's connection id from a ping, as host/link.py adds it, for a
+        """values + the board's connection id from a ping, as host/board/link.py adds it, for a
         command that carries one and was given without it."""
         if ftype not in p.CONN_COMMANDS or len(values) == len(p.REQUEST[ftype][1]):
             return values

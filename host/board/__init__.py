@@ -1,0 +1,2 @@
+"""The board side of the host: the serial link, telemetry, capture, settling, motion, the
+shared port (serve, dashboard), port discovery and flashing."""

@@ -1,0 +1,214 @@
+"""The live dashboard (`host dashboard`): a Bokeh server page on 127.0.0.1 over a `host serve` link.
+
+`Session` is the board side, without Bokeh: one client of the server (host/board/serve.py) that
+streams telemetry through `capture.Capture` (the rows `host capture` writes: time unwrapped,
+losses counted), keeps the recent rows for the pages, and runs the controls as the host
+commands do (`host.board.motion`, `capture.record` for a recording, `host backup`'s own code).
+`make_document` builds one browser page: plots fed by a streaming ColumnDataSource every
+`REFRESH_MS`, the status panel, the controls.  Bokeh serves its own JavaScript from the
+installed package (no CDN), so the page works offline.
+"""
+
+from __future__ import annotations
+
+import collections
+import contextlib
+import threading
+import time
+
+import numpy as np
+
+from firmware import protocol_host as protocol
+from firmware.fixedpoint import RPM_ONE
+from host import faults
+from host.board import capture, motion
+from host.board import link as linkmod
+from host.errors import HostError
+from host.files.gainsfile import Gains
+from host.files.modelfile import Model
+from host.tuning import closedloop, discrete, engine
+
+REFRESH_MS = 50  # 20 Hz page updates; every row goes to the page, none is skipped
+STATUS_MS = 1000
+KEEP_ROWS = 20_000  # rows a page may catch up on (100 s at 200 frames/s)
+COLUMNS = ("t", "seq", "sp", "rpm", "duty", "p", "i", "d", "rx_ms")
+
+
+def predict(model: Model, gains: Gains, from_rpm: float, to_rpm: float,
+            seconds: float) -> tuple[np.ndarray, np.ndarray]:
+    """The tuner's step response (t s, rpm) of ``gains`` on ``model``: the firmware's
+    fixed-point loop (`engine.evaluate`), from ``from_rpm`` held steady to ``to_rpm``."""
+    config = closedloop.LoopConfig(rate_hz=gains.rate_hz, d_filter_hz=gains.d_filter_hz,
+                                   **{k: v for k, v in (
+                                       ("duty_max_pct", gains.duty_max_pct),
+                                       ("duty_slew_pct_per_s", gains.duty_slew_pct_per_s))
+                                      if v is not None})
+    try:
+        plant = discrete.discretise(model.num, model.den, config.rate_hz)
+        problem = engine.Problem(plant, config, to_rpm, seconds, from_rpm=from_rpm)
+        ev = engine.evaluate(problem, np.array([[gains.kp, gains.ki, gains.kd]]), record=True)
+    except ValueError as exc:
+        raise HostError(f"cannot predict the step {from_rpm:g} -> {to_rpm:g} rpm: {exc}") from exc
+    assert ev.run.rpm is not None
+    return ev.run.t_s, ev.run.rpm[:, 0]
+
+
+class Session:
+    """The dashboard's link to the board (through `host serve`'s URL) and its actions.
+
+    With a ``model`` and ``gains`` (model.json, gains.json), a step also gives the tuner's
+    prediction of it (`prediction`: board time, rpm) to draw over the measured response.
+    """
+
+    def __init__(self, url: str, extended: bool = False, model: Model | None = None,
+                 gains: Gains | None = None):
+        self.url = url
+        self.extended = extended
+        self.model, self.gains = model, gains
+        self.prediction: tuple[list[float], list[float]] | None = None
+        self.link = linkmod.Link(url)
+        try:
+            self.info = linkmod.hello(self.link)
+            self.config = motion.board_config(self.link)
+        except HostError:
+            self.link.close()
+            raise
+        self._rows: collections.deque = collections.deque(maxlen=KEEP_ROWS)
+        self._count = 0  # rows ever taken: a page asks for those after its own count
+        self._lock = threading.Lock()
+        self.cap = capture.Capture(self.link, None, 1e6 / self.info.rate_hz, extended, self._row)
+        self.ended: str | None = None
+        self._recording: tuple[str, threading.Event, threading.Thread] | None = None
+        self.recorded: dict | None = None  # the last recording's summary
+        self.link.keep_telemetry = True
+        mode = protocol.STREAM_EXT if extended else protocol.STREAM_BASIC
+        self.link.request(protocol.T_STREAM, (mode, 1))
+        self._reader = threading.Thread(target=self._read, name="dashboard telemetry",
+                                        daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        self.cap.run(None, lambda cap: None)
+        self.ended = self.cap.stop_reason
+
+    def _row(self, row) -> None:
+        with self._lock:
+            self._rows.append((row, time.time() * 1000))
+            self._count += 1
+        return None
+
+    def rows_since(self, count: int) -> tuple[dict[str, list], int]:
+        """The rows after the first ``count`` (as plot columns) and the new count."""
+        with self._lock:
+            new = min(self._count - count, len(self._rows))
+            taken = list(self._rows)[len(self._rows) - new:] if new > 0 else []
+            total = self._count
+        cols: dict[str, list] = {c: [] for c in COLUMNS}
+        for row, rx_ms in taken:
+            for c, v in zip(COLUMNS, (row.t_s, row.seq, row.setpoint_rpm, row.rpm, row.duty,
+                                      row.p_duty, row.i_duty, row.d_duty, rx_ms), strict=True):
+                cols[c].append(v)
+        return cols, total
+
+    def latest(self):
+        with self._lock:
+            return self._rows[-1][0] if self._rows else None
+
+    # ---- controls: each returns a line for the page ----
+
+    def hold(self, rpm: float) -> str:
+        motion.check_setpoint(rpm, self.config)
+        motion.refuse_if_blocked(self.link)
+        if linkmod.status(self.link)["mode"] in (motion.MODE_EXCITE, motion.MODE_RELAY):
+            self.link.request(protocol.T_STOP)
+        motion.set_setpoint(self.link, rpm)
+        return f"holding {rpm:g} rpm"
+
+    def step(self, rpm: float, seconds: float) -> str:
+        """A setpoint step from the held speed to ``rpm`` for ``seconds`` (the board's step
+        test: it returns to the held speed after, and ends on a stop or host silence)."""
+        motion.check_setpoint(rpm, self.config, "step to")
+        motion.refuse_if_blocked(self.link)
+        row = self.latest()
+        base = row.setpoint_rpm if row is not None else 0.0
+        amp = round((rpm - base) * RPM_ONE)
+        if amp == 0:
+            raise HostError(f"step to {rpm:g} rpm: the setpoint is {base:g} rpm already")
+        predicted = ""
+        if self.model is not None and self.gains is not None:
+            t, w = predict(self.model, self.gains, base, rpm, seconds)
+        self.link.request(protocol.T_STEP, (1, amp, round(seconds * 1000)))
+        if self.model is not None and self.gains is not None:
+            now = self.latest()  # after the request (the prediction may take a JIT compile)
+            t0 = now.t_s if now is not None else 0.0  # the board steps at its next period
+            self.prediction = ((t + t0).tolist(), w.tolist())
+            predicted = f" (predicted by {self.gains.method}'s gains on the model: dashed)"
+        return f"step {base:g} -> {rpm:g} rpm for {seconds:g} s" + predicted
+
+    def stop(self) -> str:
+        """End any test and cut the setpoint to 0 (the wheel coasts down); never refused."""
+        if linkmod.status(self.link)["mode"] in (motion.MODE_EXCITE, motion.MODE_RELAY):
+            self.link.request(protocol.T_STOP)
+        motion.set_setpoint(self.link, 0.0)
+        return "stopped: setpoint 0"
+
+    def clear_faults(self) -> str:
+        (still,) = self.link.request(protocol.T_CLEAR_FAULTS)
+        return ("faults cleared" if not still
+                else f"still active: {faults.explain(still, self.url)}")
+
+    def backup(self, path: str) -> str:
+        from host.cli import backup as cmd_backup
+
+        with contextlib.redirect_stdout(None):
+            cmd_backup.command.callback(port=self.url, out_path=path, baud=115200)
+        return f"backup written to {path}"
+
+    def start_recording(self, path: str) -> str:
+        """`host capture` into ``path`` on a link of its own, until `stop_recording`."""
+        if self._recording is not None:
+            raise HostError(f"already recording to {self._recording[0]}")
+        done = threading.Event()
+
+        def run() -> None:
+            try:
+                with linkmod.Link(self.url) as lnk:
+                    info = linkmod.hello(lnk)
+                    self.recorded, _ = capture.record(
+                        lnk, info, path, None, 1, self.extended,
+                        watch=lambda row: capture.COMPLETED if done.is_set() else None)
+            except HostError as exc:
+                self.recorded = {"output": path, "stop_reason": str(exc)}
+
+        thread = threading.Thread(target=run, name="dashboard recording", daemon=True)
+        self._recording = (path, done, thread)
+        thread.start()
+        return f"recording to {path}"
+
+    def stop_recording(self) -> str:
+        if self._recording is None:
+            raise HostError("not recording")
+        path, done, thread = self._recording
+        done.set()
+        thread.join(timeout=5.0)
+        self._recording = None
+        return capture.describe(self.recorded) if self.recorded and "frames" in \
+            self.recorded else f"{path}: {self.recorded}"
+
+    def status_text(self) -> str:
+        st = linkmod.status(self.link)
+        hall = "none yet" if st["hall_state"] == 0xFF else f"{st['hall_state']:03b}"
+        names = ", ".join(faults.names(st["faults"])) or "none"
+        return (f"mode: {motion.MODE_NAMES.get(st['mode'], st['mode'])} | faults: {names} | "
+                f"hall: {hall} dir {st['direction']:+d} | board rx {st['frames_rx']} "
+                f"bad_crc {st['bad_crc']} tx {st['frames_tx']} dropped {st['tx_dropped']} | "
+                f"host frames {self.cap.tracker.frames} lost {self.cap.tracker.lost} "
+                f"damaged {self.link.decoder.bad_frames()}")
+
+    def close(self) -> None:
+        if self._recording is not None:
+            with contextlib.suppress(HostError):
+                self.stop_recording()
+        with contextlib.suppress(HostError):
+            self.link.request(protocol.T_STREAM, (protocol.STREAM_OFF, 1))
+        self.link.close()

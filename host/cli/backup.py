@@ -1,0 +1,31 @@
+"""``host backup PORT -o board.json``: the board's firmware, rate, gains and every setting."""
+
+from __future__ import annotations
+
+import time
+
+import click
+
+from host.board import link as linkmod
+from host.cli.status import read_status
+from host.files import backupfile
+
+
+@click.command(name="backup")
+@click.argument("port")
+@click.option("-o", "--output", "out_path", required=True, help="Write the backup here (JSON).")
+@click.option("--baud", default=115200, show_default=True, help="Line rate (ignored by USB CDC).")
+def command(port: str, out_path: str, baud: int) -> None:
+    """Save what the board at PORT runs: firmware version, control rate, gains, and every
+    limit and failsafe setting; `host restore PORT board.json` puts the gains back."""
+    with linkmod.Link(port, baud) as lnk:
+        s = read_status(lnk)
+    doc = {key: s[key] for key in ("firmware_version", "protocol_version", "rate_hz",
+                                   "gains_from", "config", "port")}
+    doc["gains"] = {k: s["gains"][k] for k in ("kp_q23", "ki_q23", "kd_q23")}
+    doc["taken"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+    backupfile.write(out_path, doc)
+    g = doc["gains"]
+    click.echo(f"{out_path}: firmware {doc['firmware_version']}, {doc['rate_hz']} Hz, "
+               f"kp_q23 {g['kp_q23']} ki_q23 {g['ki_q23']} kd_q23 {g['kd_q23']} "
+               f"({doc['gains_from']}), {len(doc['config'])} settings")

@@ -1,0 +1,215 @@
+"""``host push PORT gains.json``: check the gains, set them on the board, verify, optionally save.
+
+The file's q23 integers are what is sent (they are what the tuner simulated); another of its
+``methods`` is quantised with the firmware's own rounding (`firmware.fixedpoint.gain_to_q23`).
+Refused unless ``--force``: margins below the tuner's limits (`host.tuning.engine.Constraints`), a
+closed loop the tuner found unstable (a margin <= 0 or -inf), a margin not recorded (null), or a
+board whose control rate is not the one the gains were tuned for.  A board reset anywhere in
+the sequence is an error that says what the board runs and whether the gains are saved (`push`).
+"""
+
+from __future__ import annotations
+
+import click
+
+from firmware import protocol_host as protocol
+from firmware.fixedpoint import gain_to_q23, q23_to_gain
+from firmware.pid import coefficients
+from host.board import link as linkmod
+from host.errors import HostError, NoAnswer, Refused
+from host.files import gainsfile
+
+
+def choose(gains: gainsfile.Gains, method: str | None) -> tuple[str, tuple[int, int, int]]:
+    """(method name, its q23 gains); the file's own q23 values for its chosen method."""
+    name = gains.method if method is None else method
+    if name not in gains.methods:
+        raise HostError(f"gains file has no method {name!r} (have: {', '.join(gains.methods)})")
+    if name == gains.method:
+        q23 = (gains.kp_q23, gains.ki_q23, gains.kd_q23)
+    else:
+        row = gains.methods[name]
+        q23 = tuple(gain_to_q23(row[k]) for k in ("kp", "ki", "kd"))
+    try:
+        coefficients(*q23, gains.rate_hz, gains.d_filter_hz)
+    except ValueError as exc:
+        raise HostError(f"method {name!r}: the firmware would refuse these gains: {exc}") from exc
+    return name, q23
+
+
+# The tuner's limits (host.tuning.engine.Constraints; a test keeps them equal): not imported
+# from there because host.tuning.engine pulls in numba and the tuner, start-up a serial command
+# need not pay.
+MIN_GAIN_MARGIN_DB = 6.0
+MIN_PHASE_MARGIN_DEG = 30.0
+
+
+def margin_problems(row: dict) -> list[str]:
+    """Why the closed loop these gains were scored on is not safe enough ([] if it is).
+
+    Margins as `host.files.gainsfile.read` gives them: +inf (no crossover) passes, -inf (unstable)
+    and None (not recorded: null in gains.json) do not.
+    """
+    gm, pm = row.get("gain_margin_db"), row.get("phase_margin_deg")
+    missing = [name for name, v in (("gain", gm), ("phase", pm)) if v is None]
+    if missing:
+        return [f"no {' or '.join(missing)} margin recorded (null: not computed, or a file "
+                "from before infinite margins were written as \"inf\"/\"-inf\"; re-tune)"]
+    if gm <= 0 or pm <= 0:
+        return [f"the closed loop is unstable on the model (gain margin {gm:.1f} dB, "
+                f"phase margin {pm:.1f} deg)"]
+    problems = []
+    if gm < MIN_GAIN_MARGIN_DB:
+        problems.append(f"gain margin {gm:.1f} dB < {MIN_GAIN_MARGIN_DB:g} dB")
+    if pm < MIN_PHASE_MARGIN_DEG:
+        problems.append(f"phase margin {pm:.1f} deg < {MIN_PHASE_MARGIN_DEG:g} deg")
+    return problems
+
+
+def _refuse_or_warn(problems: list[str], force: bool, what: str) -> None:
+    if not problems:
+        return
+    text = "; ".join(problems)
+    if not force:
+        raise HostError(f"refusing {what}: {text} (--force pushes them anyway)")
+    click.echo(f"host: warning: pushing {what} despite: {text}", err=True)
+
+
+class ResetWatch:
+    """Whether the board reset since this was made: a boot frame arrived (the firmware sends
+    one at boot, ahead of any reply, so it comes before the reply of the first command the new
+    boot answers), or the uptime in ``status`` went backwards (the boot frame may be lost; this
+    sees a reset only if the board had been up longer than the reset and a retry took)."""
+
+    def __init__(self, lnk: linkmod.Link):
+        self.lnk = lnk
+        self.boots = lnk.boots
+        self.uptime_ms = linkmod.status(lnk)["uptime_ms"]
+        self.evidence: str | None = None
+
+    def after(self, what: str) -> bool:
+        """Called after each reply: True (and `evidence` set) once a boot frame came."""
+        if self.evidence is None and self.lnk.boots != self.boots:
+            self.evidence = f"a boot frame came before the reply to {what}"
+        return self.evidence is not None
+
+    def uptime(self) -> bool:
+        """Ask status: True (and `evidence` set) if the uptime went backwards."""
+        now_ms = linkmod.status(self.lnk)["uptime_ms"]
+        if not self.after("status") and now_ms < self.uptime_ms:
+            self.evidence = (f"its uptime went back from {self.uptime_ms / 1000:.1f} s to "
+                             f"{now_ms / 1000:.1f} s")
+        return self.evidence is not None
+
+
+def push(lnk: linkmod.Link, q23: tuple[int, int, int], save: bool) -> None:
+    """Set, read back and compare exactly, optionally save; HostError on any mismatch, and on
+    a board reset anywhere in the sequence (which would leave other gains running or saved).
+
+    The save names the gains, and the board stores them only if they are the ones it runs.
+    """
+    q23 = tuple(q23)
+    watch = ResetWatch(lnk)
+    lnk.request(protocol.T_SET_GAINS, q23)
+    watch.after("set_gains")
+    back = linkmod.gains(lnk)
+    if watch.after("get_gains"):
+        raise HostError(_reset_message(lnk, watch, q23, False if save else None))
+    if back != q23:
+        raise HostError(f"board on {lnk.port} reads back gains {back} after set_gains {q23}: "
+                        "not applied as sent")
+    saved: bool | None = False
+    if save:
+        try:
+            lnk.request(protocol.T_SAVE_GAINS, q23)
+            saved = True
+        except NoAnswer as exc:
+            raise HostError(f"{exc}; the new gains run now, but whether they are saved is "
+                            "unknown: push again with --save (a repeat is harmless), or "
+                            "power-cycle the board and compare the gains `host status` "
+                            "shows") from exc
+        except Refused as exc:
+            reset = watch.after("save_gains")
+            if exc.error != protocol.E_GAINS_DIFFER and not reset:
+                raise HostError(f"{exc}; the new gains run now but are not saved") from exc
+            watch.evidence = watch.evidence or ("save_gains was refused: the board runs other "
+                                                "gains than it read back")
+            raise HostError(_reset_message(lnk, watch, q23, False)) from exc
+    if (save and watch.after("save_gains")) or watch.uptime():
+        raise HostError(_reset_message(lnk, watch, q23, saved if save else None))
+
+
+def _reset_message(lnk: linkmod.Link, watch: ResetWatch, q23: tuple, saved: bool | None) -> str:
+    """What a reset during the push left: the gains the board runs now, and what was saved
+    (``saved`` None: no save was asked for)."""
+    try:
+        now = linkmod.gains(lnk)
+    except HostError:
+        now = None
+    if now == q23:
+        runs = "runs the pushed gains"
+    else:
+        runs = "runs gains that could not be read" if now is None else f"runs other gains {now}"
+    done = saved is not False and now == q23
+    stored = ("" if saved is None else
+              f", and {'they' if now == q23 else 'the pushed gains'} are"
+              f"{'' if saved else ' not'} saved")
+    return (f"board on {lnk.port} reset during the push ({watch.evidence}): it {runs}"
+            f"{stored}" + ("" if done else "; push again"))
+
+
+@click.command(name="push")
+@click.argument("port")
+@click.argument("gains_path", metavar="GAINS.JSON")
+@click.option("--method", default=None, help="Push this one of the file's methods "
+              "(default: the file's chosen method).")
+@click.option("--save", is_flag=True, help="Also store them in the board's flash "
+              "(refused while the motor runs).")
+@click.option("--force", is_flag=True, help="Push gains that fail the safety checks.")
+@click.option("--model", "model_path", default=None, metavar="MODEL.json",
+              help="Check the margins of the gains pushed on this model (the one they were "
+                   "tuned on) instead of the margins the file recorded.")
+@click.option("--baud", default=115200, show_default=True, help="Line rate (ignored by USB CDC).")
+def command(port: str, gains_path: str, method: str | None, save: bool, force: bool,
+            model_path: str | None, baud: int) -> None:
+    """Validate GAINS.JSON, set its gains on the board at PORT and verify them.
+
+    The gains run at once (the firmware switches bumplessly); --save makes them survive a
+    reset.  Refused unless --force: margins below 6 dB / 30 deg on the model they were tuned
+    on, an unstable loop, margins not recorded, or a board whose control rate differs from the
+    file's rate_hz.
+    """
+    gains = gainsfile.read(gains_path)
+    name, q23 = choose(gains, method)
+    what = f"{gains_path} (method {name})"
+    row = dict(gains.methods[name])
+    if model_path is not None:  # the margins of what is pushed, on the model it names
+        from host.cli.trial import predict
+
+        obj = gains.objective
+        margins, _ = predict(model_path, gains, q23, float(obj.get("from_rpm", 0.0)),
+                             float(obj["setpoint_rpm"]), float(obj["horizon_s"]))
+        row.update(margins)
+        where = f"on {model_path}"
+    else:
+        recorded = tuple(gain_to_q23(row[k]) for k in ("kp", "ki", "kd"))
+        if recorded != q23:  # the file's gains were edited after the tuner scored them
+            _refuse_or_warn([f"its gains {q23} are not the ones the tuner scored {recorded}: "
+                             "its margins do not describe them (--model MODEL.json computes "
+                             "them)"], force, what)
+        where = "as the tuner recorded them"
+    _refuse_or_warn(margin_problems(row), force, what)
+    with linkmod.Link(port, baud) as lnk:
+        info = linkmod.hello(lnk)
+        if info.rate_hz != gains.rate_hz:
+            _refuse_or_warn([f"tuned for {gains.rate_hz} Hz, the board runs {info.rate_hz} Hz"],
+                            force, what)
+        push(lnk, q23, save)
+    click.echo(f"{port}: method {name}, verified" + (", saved" if save else
+                                                       ", not saved (--save to keep)"))
+    for key, value in zip(("kp", "ki", "kd"), q23, strict=True):
+        click.echo(f"  {key} = {q23_to_gain(value):.9g}  ({key}_q23 {value})")
+    for key, unit in (("gain_margin_db", "dB"), ("phase_margin_deg", "deg")):
+        value = row.get(key)
+        click.echo(f"  {key} = " + ("not recorded" if value is None else
+                                    f"{value:.2f} {unit} ({where})"))

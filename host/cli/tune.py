@@ -1,0 +1,528 @@
+"""``host tune model.json``: gains for the ride, judged on the board's loop, beside the rules.
+
+The default objective, ``ride``, scores a small step and a hill at the operating point and the
+duty's noise from the hall estimator, under hard limits (Ms, margins, settling); the paper's
+objectives (``itae``, ``iae``, ``ise``, ``itse``) score one step.  Every method -- Ziegler–
+Nichols from the discrete loop (and from a relay test with ``--relay``), SIMC and AMIGO from
+the model, the firefly -- is scored the same way, and only a set that meets every hard limit
+is chosen.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import NamedTuple
+
+import click
+import numpy as np
+
+from firmware.app import Config as FirmwareConfig
+from firmware.fixedpoint import DUTY_ONE, GAIN_Q
+from host.errors import HostError
+from host.files import gainsfile
+from host.tuning import closedloop, discrete, engine, firefly, rules, zn
+
+_BASELINES = ("simc-pi", "simc-pid", "amigo-pi", "amigo-pid")
+_RIDE_STEP = 0.05  # the ride's small step: 5 % of the operating point's speed
+
+
+@dataclass(frozen=True)
+class Model:
+    """What tuning needs from model.json: the continuous plant, its operating point's speed
+    (rpm; 0 when not known), its dead time (s) and the file's hash."""
+
+    num: np.ndarray
+    den: np.ndarray
+    sha256: str
+    operating_point_rpm: float = 0.0
+    dead_time_s: float = 0.0
+    gate_refusal: str | None = None  #: why identify's fit gate failed (None: it passed)
+
+
+def load_model(path: str) -> Model:
+    """Read model.json through `host.files.modelfile` (its one parser: it checks ``dead_time_s``,
+    0 in files that do not hold it) and hash the file."""
+    from host.files import modelfile
+    from host.files.readfile import JSON_MAX_BYTES, read_bytes
+
+    p = Path(path)
+    raw = read_bytes(p, "model file", JSON_MAX_BYTES)
+    model = modelfile.read_model(p)
+    return Model(np.asarray(model.num, float), np.asarray(model.den, float),
+                 hashlib.sha256(raw).hexdigest(), float(model.operating_point_rpm),
+                 float(model.dead_time_s), modelfile.gate_refusal(model, path))
+
+
+def _check_gate(model: Model, force: bool) -> None:
+    """Refuse a model that failed `host identify`'s fit gate unless ``force`` (then warn)."""
+    if model.gate_refusal and not force:
+        raise HostError(f"{model.gate_refusal}; --force tunes it anyway")
+    if model.gate_refusal:
+        click.echo(f"host: warning: {model.gate_refusal}", err=True)
+
+
+def _parse_bounds(text: str | None) -> firefly.Bounds | None:
+    """``kp_lo:kp_hi,ki_lo:ki_hi,kd_lo:kd_hi`` (physical units) -> Bounds."""
+    if text is None:
+        return None
+    try:
+        pairs = [tuple(float(v) for v in part.split(":")) for part in text.split(",")]
+        if len(pairs) != 3 or any(len(p) != 2 for p in pairs):
+            raise ValueError
+        return firefly.Bounds.from_ranges([p[0] for p in pairs], [p[1] for p in pairs])
+    except ValueError as exc:
+        raise HostError(f"--bounds {text!r}: want kp_lo:kp_hi,ki_lo:ki_hi,kd_lo:kd_hi with "
+                        f"0 <= lo < hi, finite{': ' + str(exc) if str(exc) else ''}") from exc
+
+
+def _parse_relay(text: str | None) -> zn.Ultimate | None:
+    """``KU,PU`` (duty/rpm, s) or a relay JSON file holding ``ku`` and ``pu_s``."""
+    if text is None:
+        return None
+    try:
+        if Path(text).is_file():
+            doc = json.loads(Path(text).read_text(encoding="utf-8"))
+            ku, pu = doc["ku"], doc["pu_s"]
+        else:
+            ku, pu = text.split(",")
+        ku, pu = float(ku), float(pu)
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise HostError(f"--relay {text!r}: want KU,PU (duty/rpm, s) or a relay JSON file "
+                        "with ku and pu_s") from exc
+    if not (math.isfinite(ku) and math.isfinite(pu) and ku > 0 and pu > 0):
+        raise HostError(f"--relay {text!r}: Ku and Pu must be finite and > 0")
+    return zn.Ultimate(ku, pu, 2 * math.pi / pu, "relay test")
+
+
+@click.command(name="tune")
+@click.argument("model_path", metavar="MODEL.json")
+@click.option("--method", type=click.Choice(("zn", "rules", "firefly", "all")), default="all",
+              show_default=True, help="zn: Ziegler–Nichols; rules: SIMC and AMIGO.")
+@click.option("--objective", type=click.Choice(tuple(engine.OBJECTIVES)), default="ride",
+              show_default=True, help="ride: step, hill and duty noise at the operating "
+                                      "point (docs/tuning.md); the others: one step.")
+@click.option("--setpoint", "setpoint_rpm", type=float, default=None,
+              help="Setpoint after the step in rpm (default: ride 5 % above --from-rpm, "
+                   "else half the speed at full duty).")
+@click.option("--from-rpm", "from_rpm", type=float, default=None,
+              help="Speed the step starts from, the loop steady there (0: from rest; default: "
+                   "ride the model's operating point, else 0).")
+@click.option("--horizon", "horizon_s", type=float, default=10.0, show_default=True,
+              help="Step (and hill) length in s.")
+@click.option("--max-ms", type=float, default=1.7, show_default=True,
+              help="Hard limit on the peak sensitivity max |1/(1+L)|.")
+@click.option("--hill", "hill_duty", type=float, default=-0.05, show_default=True,
+              help="The hill: a duty step at the plant's input (negative: uphill).")
+@click.option("--noise-rpm", type=float, default=None,
+              help="Std of the speed measurement's noise in rpm (default: the hall "
+                   "estimator's at the operating point, from --pole-pairs, --hall-avg and "
+                   "--edge-jitter-us).")
+@click.option("--pole-pairs", type=int, default=FirmwareConfig.pole_pairs, show_default=True)
+@click.option("--hall-avg", type=int, default=FirmwareConfig.hall_n_avg, show_default=True,
+              help="Edges the hall estimator averages.")
+@click.option("--edge-jitter-us", type=float, default=20.0, show_default=True,
+              help="Jitter of a hall edge's time stamp (IRQ latency), us.")
+@click.option("--relay", "relay_text", default=None,
+              help="A relay test's KU,PU (or its JSON): adds its Ziegler–Nichols set.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--runs", type=click.IntRange(1, 100), default=1, show_default=True,
+              help="Firefly runs from seeds SEED, SEED+1, ...; the lowest cost is kept. The "
+                   "paper's study is one run; a few make an unlucky seed's basin unlikely.")
+@click.option("--rate-hz", type=int, default=FirmwareConfig.rate_hz, show_default=True)
+@click.option("--d-filter-hz", type=int, default=FirmwareConfig.d_filter_hz, show_default=True)
+@click.option("--duty-max-pct", type=int, default=FirmwareConfig.duty_max_pct,
+              show_default=True, help="The board's duty limit (firmware Config.duty_max_pct).")
+@click.option("--duty-slew-pct-per-s", type=int, default=FirmwareConfig.duty_slew_pct_per_s,
+              show_default=True, help="The board's duty slew (Config.duty_slew_pct_per_s).")
+@click.option("--delay", "delay_samples", type=int, default=1, show_default=True,
+              help="The loop's own delay in control periods (measurement + computation); "
+                   "the plant's dead time (model.json dead_time_s) is added to it.")
+@click.option("--bounds", "bounds_text", default=None,
+              help="Firefly bounds kp_lo:kp_hi,ki_lo:ki_hi,kd_lo:kd_hi (duty/rpm units).")
+@click.option("--max-overshoot", type=float, default=10.0, show_default=True,
+              help="Overshoot limit in percent (penalty).")
+@click.option("-o", "--output", "out_path", default=None, help="Write gains.json here.")
+@click.option("--plot", "plot_path", default=None, help="Write the step responses (PNG).")
+@click.option("--json", "as_json", is_flag=True, help="Print gains.json to stdout.")
+@click.option("--force", is_flag=True, help="Tune a model that failed identify's fit gate.")
+def command(model_path, method, objective, setpoint_rpm, from_rpm, horizon_s, max_ms,
+            hill_duty, noise_rpm, pole_pairs, hall_avg, edge_jitter_us, relay_text, seed, runs,
+            rate_hz, d_filter_hz, duty_max_pct, duty_slew_pct_per_s, delay_samples,
+            bounds_text, max_overshoot, out_path, plot_path, as_json, force):
+    """Tune the speed PID for MODEL.json on the firmware's fixed-point loop."""
+    bounds = _parse_bounds(bounds_text)
+    relay = _parse_relay(relay_text)
+    model = load_model(model_path)
+    _check_gate(model, force)
+    if delay_samples < 0:
+        raise HostError("--delay must be >= 0 (delay_samples)")
+    plant_delay = int(round(model.dead_time_s * rate_hz))
+    config = closedloop.LoopConfig(rate_hz=rate_hz, d_filter_hz=d_filter_hz,
+                                   delay_samples=delay_samples,
+                                   duty_max_pct=duty_max_pct,
+                                   duty_slew_pct_per_s=duty_slew_pct_per_s)
+    ride = _ride(model, hill_duty, noise_rpm, pole_pairs, hall_avg, edge_jitter_us, from_rpm)
+    problem = _problem(model, objective, setpoint_rpm, horizon_s, config, max_overshoot,
+                       from_rpm, max_ms, ride, plant_delay)
+    problem, results, ff_runs, widened = _run_methods(problem, model, method, bounds, seed,
+                                                      runs, relay, quiet=as_json)
+    best = _choose(problem, results)
+    if best is not None:
+        gains = _gains_doc(problem, results, best, model.sha256, ff_runs, widened, plant_delay)
+        if out_path:
+            gainsfile.write(out_path, gains)
+        if as_json:
+            click.echo(json.dumps(gains.to_json(), indent=2))
+    if plot_path:
+        _plot(plot_path, problem, results)
+    if not as_json:
+        _print_report(problem, results, best, model, ff_runs, widened, plant_delay)
+    if best is None:
+        raise HostError(f"no gain set meets the hard limits ({_limits_text(problem)}): "
+                        "nothing chosen, no gains written")
+
+
+def _limits_text(problem: engine.Problem) -> str:
+    lim = problem.limits
+    return (f"Ms <= {lim.max_ms:g}, GM >= {lim.min_gain_margin_db:g} dB, PM >= "
+            f"{lim.min_phase_margin_deg:g} deg, the step settles within "
+            f"{problem.horizon_s:g} s")
+
+
+def _ride(model: Model, hill_duty, noise_rpm, pole_pairs, hall_avg, edge_jitter_us,
+          from_rpm) -> engine.Ride:
+    """The hill and the measurement's noise (the hall estimator's at the operating point)."""
+    if not (math.isfinite(hill_duty) and -0.5 <= hill_duty <= 0.5 and hill_duty != 0):
+        raise HostError(f"--hill {hill_duty:g}: want a duty step, -0.5..0.5 and not 0")
+    if noise_rpm is not None:
+        if not (math.isfinite(noise_rpm) and 0 <= noise_rpm <= 100):
+            raise HostError(f"--noise-rpm {noise_rpm:g} must be 0..100 rpm")
+        return engine.Ride(hill_duty=hill_duty, noise_rpm=noise_rpm)
+    rpm = _operating_rpm(model) if from_rpm in (None, 0) else from_rpm
+    if not (1 <= pole_pairs <= 100 and 1 <= hall_avg <= 48 and math.isfinite(edge_jitter_us)
+            and 0 <= edge_jitter_us <= 10_000):
+        raise HostError("--pole-pairs must be 1..100, --hall-avg 1..48, --edge-jitter-us "
+                        "0..10000")
+    noise = engine.hall_noise_rpm(max(rpm, 1.0), pole_pairs, hall_avg, edge_jitter_us)
+    return engine.Ride(hill_duty=hill_duty, noise_rpm=noise)
+
+
+def _operating_rpm(model: Model) -> float:
+    """The model's operating point, else half the speed at full duty."""
+    if model.operating_point_rpm > 0:
+        return model.operating_point_rpm
+    return 0.5 * _dc_rpm(model)
+
+
+def _dc_rpm(model: Model) -> float:
+    return float(np.polyval(model.num, 0.0) / np.polyval(model.den, 0.0))
+
+
+def _problem(model: Model, objective, setpoint_rpm, horizon_s, config, max_overshoot,
+             from_rpm=None, max_ms=1.7, ride: engine.Ride | None = None,
+             plant_delay: int = 0) -> engine.Problem:
+    """The tuning problem; the plant behind ``plant_delay`` periods of its own dead time."""
+    if not (0 < config.duty_max_pct <= 100 and config.duty_slew_pct_per_s > 0):
+        raise HostError("--duty-max-pct must be 1..100 and --duty-slew-pct-per-s > 0")
+    try:
+        config.firmware_pid()
+        config.firmware_output()
+        plant = discrete.with_input_delay(
+            discrete.discretise(model.num, model.den, config.rate_hz), plant_delay)
+    except ValueError as exc:
+        raise HostError(f"cannot tune: {exc}") from exc
+    if not (math.isfinite(horizon_s) and 0 < horizon_s <= 600):
+        raise HostError("--horizon must be > 0 and at most 600 s")
+    if not (math.isfinite(max_ms) and max_ms > 1):
+        raise HostError(f"--max-ms {max_ms:g} must be > 1")
+    if from_rpm is None:
+        from_rpm = _operating_rpm(model) if objective == "ride" else 0.0
+    if setpoint_rpm is None:
+        setpoint_rpm = (from_rpm * (1 + _RIDE_STEP) if objective == "ride" and from_rpm > 0
+                        else 0.5 * _dc_rpm(model))
+    if not (math.isfinite(setpoint_rpm) and 0 < setpoint_rpm < 2000):
+        raise HostError(f"setpoint {setpoint_rpm:g} rpm is outside 0 < rpm < 2000 "
+                        "(give --setpoint)")
+    if not (math.isfinite(from_rpm) and 0 <= from_rpm < 2000 and from_rpm != setpoint_rpm):
+        raise HostError(f"--from-rpm {from_rpm:g} must be 0 <= rpm < 2000 and differ from the "
+                        f"setpoint {setpoint_rpm:g} rpm")
+    problem = engine.Problem(plant, config, setpoint_rpm, horizon_s, objective,
+                             engine.Constraints(max_overshoot_percent=max_overshoot), from_rpm,
+                             engine.Limits(max_ms=max_ms), ride or engine.Ride())
+    try:
+        problem.start()
+        if objective == "ride":
+            hold = problem.from_rpm or problem.setpoint_rpm
+            start = closedloop.operating_point(plant, config, hold)  # the hill's start
+            need = start.duty_q27 / DUTY_ONE - problem.ride.hill_duty
+            if not 0 <= need <= config.out_max_q27 / DUTY_ONE:
+                raise ValueError(f"holding {hold:g} rpm on the hill needs duty {need:.3f}, "
+                                 "outside the loop's limits")
+    except ValueError as exc:
+        raise HostError(f"--from-rpm {from_rpm:g}: {exc}") from exc
+    return problem
+
+
+class FireflyRuns(NamedTuple):
+    """The firefly's runs: cost per seed, and the seed whose gains were kept (lowest cost)."""
+
+    costs: dict[int, float]
+    kept_seed: int
+
+
+def _baseline_gains(problem: engine.Problem, model: Model) -> dict[str, list[float]]:
+    """SIMC and AMIGO from the model, with the loop's and the plant's dead time."""
+    rate = problem.config.rate_hz
+    theta = (round(model.dead_time_s * rate) / rate
+             + rules.loop_dead_time_s(problem.config.delay_samples, rate))
+    return {g.rule: [g.kp, g.ki, g.kd] for g in rules.baselines(model.num, model.den, theta)}
+
+
+def _run_methods(problem, model, method, bounds, seed, runs, relay, quiet):
+    """The problem as scored (the ride's with its reference), each method's evaluation, the
+    firefly's `FireflyRuns` (None without it) and the bounds it widened."""
+    results, ff_runs, widened = {}, None, ()
+    sets: dict[str, list[float]] = {}
+    try:
+        if method in ("zn", "all"):
+            for name, rule in (("zn", "pid"), ("zn-some-overshoot", "pid-some-overshoot")):
+                _, z = engine.ziegler_nichols(problem, rule)
+                sets[name] = [z.kp, z.ki, z.kd]
+        if relay is not None:
+            z = zn.tune(relay, "pid")
+            sets["relay-zn"] = [z.kp, z.ki, z.kd]
+        if method in ("rules", "all") or (method == "firefly" and problem.objective == "ride"):
+            sets.update(_baseline_gains(problem, model))
+        results = {k: engine.evaluate(problem, [g], record=True, full=True)
+                   for k, g in sets.items()}
+        if problem.objective == "ride":
+            problem = _with_reference(problem, results)
+            results = {k: engine.evaluate(problem, v.gains, record=True, full=True)
+                       for k, v in results.items()}  # the same figures, costs with reference
+        if method in ("firefly", "all"):
+            settings = firefly.Settings()
+            found = {}
+            with click.progressbar(length=runs * (settings.generations + 1), label="firefly",
+                                   file=None if not quiet else _Null()) as bar:
+                for s in range(seed, seed + runs):
+                    found[s] = engine.search(problem, bounds, settings, s,
+                                             progress=lambda done, total: bar.update(1))
+            costs = {s: r.result.cost for s, r in found.items()}
+            ff_runs = FireflyRuns(costs, min(costs, key=costs.get))
+            kept = found[ff_runs.kept_seed]
+            widened = kept.widened
+            results["firefly"] = engine.evaluate(problem, kept.result.gains[None, :],
+                                                 record=True, full=True)
+    except ValueError as exc:
+        raise HostError(f"cannot tune: {exc}") from exc
+    if method == "firefly" and problem.objective == "ride":
+        results = {k: v for k, v in results.items() if k == "firefly" or k in _BASELINES}
+    return problem, results, ff_runs, widened
+
+
+def _with_reference(problem: engine.Problem, results: dict) -> engine.Problem:
+    """The ride problem with its reference: the best step ITAE and the best hill IAE among the
+    SIMC and AMIGO sets that meet the hard limits (each may come from another set)."""
+    ok = [results[k] for k in _BASELINES if k in results and results[k].feasible[0]]
+    if not ok:
+        return problem
+    ref = (min(float(e.metrics.itae[0]) for e in ok),
+           min(float(e.hill.iae_rpm_s[0]) for e in ok))
+    return dataclasses.replace(problem, ride=dataclasses.replace(problem.ride, reference=ref))
+
+
+def _choose(problem, results) -> str | None:
+    """The lowest cost among the sets that meet every hard limit and, for the ride, that no
+    qualifying SIMC/AMIGO set beats on both the step and the hill; None if none does."""
+    ok = [k for k, ev in results.items() if ev.feasible[0] and math.isfinite(ev.cost[0])]
+    if problem.objective == "ride":
+        ok = [k for k in ok if not _dominated_by(problem, results, k)]
+    return min(ok, key=lambda k: results[k].cost[0]) if ok else None
+
+
+def _figures(ev: engine.Evaluation) -> tuple[float, float]:
+    return float(ev.metrics.itae[0]), float(ev.hill.iae_rpm_s[0])
+
+
+def _dominated_by(problem, results, name) -> list[str]:
+    """The qualifying SIMC/AMIGO sets at least as good as ``name`` on both the step ITAE and
+    the hill IAE and better on one."""
+    mine = _figures(results[name])
+    out = []
+    for k in _BASELINES:
+        if k == name or k not in results or not results[k].feasible[0]:
+            continue
+        theirs = _figures(results[k])
+        if all(t <= m for t, m in zip(theirs, mine, strict=True)) and theirs != mine:
+            out.append(k)
+    return out
+
+
+def _beats_rules(results, name) -> list[str]:
+    """The qualifying SIMC/AMIGO sets that ``name`` is not at least as good as on both."""
+    mine = _figures(results[name])
+    return [k for k in _BASELINES if k != name and k in results and results[k].feasible[0]
+            and not all(m <= t for m, t in zip(mine, _figures(results[k]), strict=True))]
+
+
+class _Null:
+    def write(self, _):
+        return 0
+
+    def flush(self):
+        pass
+
+
+def _gains_doc(problem, results, best, sha, ff_runs: FireflyRuns | None, widened,
+               plant_delay) -> gainsfile.Gains:
+    methods = {}
+    for name, ev in results.items():
+        row = ev.row(0)
+        methods[name] = {k: row[k] for k in gainsfile.METHOD_FIELDS + gainsfile.RIDE_FIELDS}
+    q = np.rint(results[best].gains[0] * (1 << GAIN_Q)).astype(int)
+    objective = {"name": problem.objective, "horizon_s": problem.horizon_s,
+                 "setpoint_rpm": problem.setpoint_rpm, "from_rpm": problem.from_rpm,
+                 "units": engine.OBJECTIVES[problem.objective],
+                 "max_ms": problem.limits.max_ms,
+                 "min_gain_margin_db": problem.limits.min_gain_margin_db,
+                 "min_phase_margin_deg": problem.limits.min_phase_margin_deg,
+                 "hill_duty": problem.ride.hill_duty, "noise_rpm": problem.ride.noise_rpm,
+                 "plant_delay_samples": plant_delay,
+                 "loop_delay_samples": problem.config.delay_samples}
+    if problem.objective == "ride":
+        objective.update(hill_weight=problem.ride.hill_weight,
+                         noise_weight=problem.ride.noise_weight)
+        if problem.ride.reference is not None:
+            objective.update(reference_itae=problem.ride.reference[0],
+                             reference_hill_iae_rpm_s=problem.ride.reference[1],
+                             behind_rules=_beats_rules(results, best))
+    if ff_runs:  # which firefly run the gains are, so that `host tune --seed` repeats it
+        objective.update(firefly_seed=ff_runs.kept_seed, firefly_runs=len(ff_runs.costs),
+                         widened_bounds=list(widened))
+    c = problem.config
+    return gainsfile.Gains(int(q[0]), int(q[1]), int(q[2]), best, c.rate_hz, c.d_filter_hz,
+                           objective, sha, methods, c.duty_max_pct, c.duty_slew_pct_per_s)
+
+
+def _missed(problem, ev) -> str:
+    """The hard limits a set misses, or "ok"."""
+    lim, m, row = problem.limits, ev.metrics, ev.row(0)
+    out = []
+    if not ev.margins.stable[0]:
+        return "unstable"
+    if row["ms"] > lim.max_ms:
+        out.append("Ms")
+    if row["gain_margin_db"] < lim.min_gain_margin_db:
+        out.append("GM")
+    if row["phase_margin_deg"] < lim.min_phase_margin_deg:
+        out.append("PM")
+    if not math.isfinite(m.settling_time_s[0]):
+        out.append("settle")
+    return ",".join(out) or "ok"
+
+
+def _print_report(problem, results, best, model, ff_runs: FireflyRuns | None, widened,
+                  plant_delay) -> None:
+    cont = zn.continuous_ultimate(model.num, model.den)
+    ult = zn.discrete_ultimate(problem.plant, problem.config.delay_samples)
+    c = problem.config
+    if plant_delay:
+        ult = dataclasses.replace(ult, source=ult.source + f" and {plant_delay} of the plant")
+    click.echo(f"loop: {c.rate_hz} Hz, {c.delay_samples} sample delay"
+               + (f", the plant's dead time {plant_delay} samples ({model.dead_time_s:g} s)"
+                  if plant_delay else "")
+               + f", D filter {c.d_filter_hz} Hz, duty 0..{c.out_max_q27 / DUTY_ONE:.4g} "
+               f"slewed {c.duty_slew_q27 / DUTY_ONE:.4g}/step ({c.duty_slew_pct_per_s} %/s), "
+               "fixed point as firmware.pid + failsafe.output")
+    if cont.finite:
+        click.echo(f"continuous model: Ku {cont.ku:.4g}, Pu {cont.pu_s:.4g} s")
+    else:
+        click.echo("continuous model: infinite gain margin, no Ziegler–Nichols ultimate gain")
+    click.echo(f"{ult.source}: Ku {ult.ku:.4g} duty/rpm, Pu {ult.pu_s:.4g} s")
+    click.echo(f"objective: {problem.objective} = {engine.OBJECTIVES[problem.objective]},"
+               f" step {_step_text(problem)}, 0..{problem.horizon_s:g} s")
+    ride = problem.ride
+    click.echo(f"hill: duty {ride.hill_duty:+g} at the plant input from steady "
+               f"{problem.from_rpm or problem.setpoint_rpm:g} rpm; measurement noise "
+               f"{ride.noise_rpm:.3g} rpm std; hard limits: {_limits_text(problem)}")
+    head = ("method", "kp", "ki", "kd", "settle s", "overshoot %", "step ITAE",
+            "hill IAE", "hill max", "recover s", "Ms", "GM dB", "PM deg", "duty noise",
+            "cost", "limits")
+    click.echo(f"{head[0]:>18}  " + "  ".join(f"{h:>10}" for h in head[1:]))
+    for name, ev in results.items():
+        r = ev.row(0)
+        cells = (r["kp"], r["ki"], r["kd"], r["settling_time_s"], r["overshoot_percent"],
+                 r["itae"], r["hill_iae_rpm_s"], r["hill_max_dev_rpm"], r["hill_recovery_s"],
+                 r["ms"], r["gain_margin_db"], r["phase_margin_deg"], r["duty_noise"],
+                 r["cost"])
+        mark = "*" if name == best else " "
+        click.echo(f"{name + mark:>18}  " + "  ".join(f"{v:>10.4g}" for v in cells)
+                   + f"  {_missed(problem, ev):>10}")
+    click.echo("units: step ITAE s^2 (of e/r), hill IAE rpm s, hill max rpm, duty noise std "
+               "(fraction)")
+    if best is not None:
+        click.echo(f"* chosen: {best} (lowest cost = {problem.objective} x constraint "
+                   "penalties, among the sets that meet every hard limit)")
+    if ride.reference is not None and problem.objective == "ride":
+        click.echo(f"reference: the best qualifying SIMC/AMIGO step ITAE {ride.reference[0]:.4g}"
+                   f" and hill IAE {ride.reference[1]:.4g} rpm s; the search must match both")
+        if best is not None:
+            behind = _beats_rules(results, best)
+            click.echo(f"{best} is at least as good as every qualifying SIMC/AMIGO set on both "
+                       "the step and the hill" if not behind else
+                       f"{best} is not at least as good as {', '.join(behind)} on both the step "
+                       "and the hill (no set found is: they trade one for the other), and no "
+                       "qualifying set beats it on both")
+    if widened:
+        click.echo("firefly: the optimum landed on a bound, widened x10 and searched again: "
+                   + ", ".join(widened))
+    if ff_runs and len(ff_runs.costs) > 1:
+        costs = ff_runs.costs
+        click.echo(f"firefly: {len(costs)} runs, seeds {min(costs)}..{max(costs)}, costs "
+                   + " ".join(f"{c:.4g}" for c in costs.values())
+                   + f"; kept seed {ff_runs.kept_seed}")
+
+
+def _step_text(problem) -> str:
+    """The step as the report states it: from rest, or from a steady operating point."""
+    r0, r1 = problem.from_rpm, problem.setpoint_rpm
+    if r0 == 0:
+        return f"0 -> {r1:g} rpm from rest"
+    duty = problem.start().duty_q27 / DUTY_ONE
+    return (f"{r0:g} -> {r1:g} rpm from steady state (duty {duty:.3f}), "
+            f"figures of the change, r = {r1 - r0:g} rpm")
+
+
+def _plot(path, problem, results) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_rpm, ax_hill, ax_duty) = plt.subplots(3, 1, sharex=True, figsize=(8, 8))
+    for name, ev in results.items():
+        ax_rpm.plot(ev.run.t_s, ev.run.rpm[:, 0], label=name)
+        ax_duty.plot(ev.run.t_s, ev.run.duty_q27[:, 0] / 2**27, label=name)
+        if ev.hill_run is not None:
+            ax_hill.plot(ev.hill_run.t_s, ev.hill_run.rpm[:, 0], label=name)
+    ax_rpm.axhline(problem.setpoint_rpm, color="k", lw=0.5)
+    ax_rpm.set_ylabel("step: rpm")
+    ax_hill.set_ylabel(f"hill {problem.ride.hill_duty:+g}: rpm")
+    ax_duty.set_ylabel("step: duty")
+    ax_duty.set_xlabel("t (s)")
+    ax_rpm.legend(fontsize="small")
+    from host.files.atomic import atomic_open
+
+    fmt = Path(path).suffix.lstrip(".").lower() or "png"
+    try:
+        with atomic_open(path, "wb") as f:  # a full disk leaves no half a plot
+            fig.savefig(f, format=fmt, dpi=100)
+    except ValueError as exc:  # a format matplotlib does not know
+        raise HostError(f"cannot write plot {path}: {exc}") from exc
+    finally:
+        plt.close(fig)

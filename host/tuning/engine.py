@@ -1,0 +1,361 @@
+"""Tuning methods judged on the loop the board runs: the rules, Ziegler–Nichols and firefly.
+
+Every method's gains are quantised to the firmware's q23 integers and scored by the same
+fixed-point closed-loop simulation (`host.tuning.closedloop`) and the same discrete-loop analysis
+(`host.tuning.discrete`).  The firefly's cost is the stated objective times a penalty factor for
+each violated constraint (see `Constraints`) and each missed hard limit (`Limits`).
+
+The ride objective (``"ride"``, `Ride`) scores what a rider feels, at the operating point:
+a small setpoint step (ITAE of e/r), a hill (a duty step at the plant's input: IAE of the
+speed), and the duty's noise from the speed measurement's (H2 gain of C/(1+L) times the
+estimator's noise), under hard limits on Ms, the margins and settling.  docs/tuning.md
+explains the weights.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from firmware.fixedpoint import DUTY_ONE, GAIN_Q, KD_MAX, KI_MAX, KP_MAX, RPM_MAX_Q4
+from host.tuning import closedloop, discrete, firefly, zn
+
+_GAIN_MAX = np.array([KP_MAX, KI_MAX, KD_MAX], float)
+_Q23 = float(1 << GAIN_Q)
+
+
+@dataclass(frozen=True)
+class Constraints:
+    """Penalised, not forbidden: cost *= 1 + weight * (relative violation) for each.
+
+    ``max_saturated_s`` is the time the duty may sit at a limit in the step (None: no limit).
+    """
+
+    max_overshoot_percent: float = 10.0
+    max_saturated_s: float | None = None
+    min_gain_margin_db: float = 6.0
+    min_phase_margin_deg: float = 30.0
+    weight: float = 10.0
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Hard limits: a gain set that misses one is never chosen (`Evaluation.feasible`).
+
+    ``max_ms`` is the peak sensitivity max |1/(1+L)|; the margins are those of the discrete
+    loop; and the step must settle (inside +-2 %, so with no offset) within the horizon.
+    """
+
+    max_ms: float = 1.7
+    min_gain_margin_db: float = 6.0
+    min_phase_margin_deg: float = 30.0
+
+
+# The ride objective's weights, chosen on training plants the benchmark does not report
+# (docs/tuning.md, "The ride objective"): an IAE of the hill's normalised deviation of 0.1 s
+# costs as much as a step ITAE of 0.1 s^2 x HILL_WEIGHT; a duty noise std of 0.01 as much as
+# a step ITAE of 0.01 s^2 x NOISE_WEIGHT.
+HILL_WEIGHT = 1.0  # per s: hill IAE (of the deviation over K |hill|, s) -> ITAE units
+NOISE_WEIGHT = 3.0  # s^2 per unit duty std
+_HARD_WEIGHT = 100.0  # the search's penalty factor per unit of a hard limit's violation
+HILL_RECOVERY_BAND = 0.1  # recovered: within 10 % of the uncontrolled drop K |hill|
+
+
+@dataclass(frozen=True)
+class Ride:
+    """The ride scenario: a hill of ``hill_duty`` at the plant's input from t = 0, the speed
+    measurement's noise (std ``noise_rpm`` per control period), the weights, and the
+    ``reference`` (step ITAE, hill IAE in rpm s) that the search must match or beat on both
+    (the best qualifying textbook set's; None: none)."""
+
+    hill_duty: float = -0.05
+    noise_rpm: float = 0.0
+    hill_weight: float = HILL_WEIGHT
+    noise_weight: float = NOISE_WEIGHT
+    reference: tuple[float, float] | None = None
+
+
+def hall_noise_rpm(rpm: float, pole_pairs: int, n_avg: int, edge_jitter_us: float) -> float:
+    """Std of the hall estimator's speed at ``rpm`` (rpm), from the time stamps' jitter.
+
+    The firmware (`firmware.hall.HallRpm`) turns the span of the last ``n_avg`` edges into
+    rpm; with 6 p edges a revolution the span is ``n_avg 10 / (rpm p)`` s, and the jitter of
+    its two ends (``edge_jitter_us`` each, the IRQ's latency and the us clock) gives
+    ``rpm sqrt(2) jitter / span``; added in quadrature, the 1/16 rpm quantisation of rpm_q4.
+    At fewer edges than one a control period the estimate repeats, which this white-noise
+    figure does not model.
+    """
+    if not (rpm > 0 and pole_pairs > 0 and n_avg > 0 and edge_jitter_us >= 0):
+        raise ValueError("hall noise needs rpm, pole pairs and edges averaged > 0, jitter >= 0")
+    span_s = n_avg * 10.0 / (rpm * pole_pairs)
+    jitter = rpm * math.sqrt(2.0) * edge_jitter_us * 1e-6 / span_s
+    return math.hypot(jitter, (1.0 / 16.0) / math.sqrt(12.0))
+
+
+@dataclass(frozen=True)
+class Problem:
+    """A tuning problem: plant, loop, step, objective and constraints.
+
+    The step goes from ``from_rpm`` to ``setpoint_rpm``: from rest (0) or from the loop held
+    steady at ``from_rpm`` (`closedloop.operating_point`); the figures are of the change.
+    ``limits`` are the hard limits, in the cost as a steep penalty and in
+    `Evaluation.feasible` (None: the paper's problem, no hard limits, every stable set
+    feasible); ``ride`` the ride objective's scenario (its noise and hill are also what
+    ``evaluate(..., full=True)`` reports).
+    """
+
+    plant: discrete.DiscretePlant
+    config: closedloop.LoopConfig
+    setpoint_rpm: float
+    horizon_s: float = 10.0
+    objective: str = "itae"
+    constraints: Constraints = field(default_factory=Constraints)
+    from_rpm: float = 0.0
+    limits: Limits | None = None
+    ride: Ride = field(default_factory=Ride)
+
+    def setpoint_q4(self) -> np.ndarray:
+        return closedloop.step_setpoint_q4(self.setpoint_rpm, self.horizon_s, self.config)
+
+    def start(self) -> closedloop.OperatingPoint:
+        """The steady state the step starts in (ValueError if the loop cannot hold it)."""
+        return closedloop.operating_point(self.plant, self.config, self.from_rpm)
+
+
+OBJECTIVES = {"ride": "step itae + hill weight x hill iae / (K |hill|) + noise weight x duty "
+                      "noise std (s^2)", **closedloop.OBJECTIVES}
+
+
+@dataclass(frozen=True)
+class HillMetrics:
+    """The hill's figures per candidate (arrays (N,)): the speed as measured (rpm_q4) against
+    the operating point's, over the horizon.  ``iae_rpm_s`` the integral of |deviation| (rpm s),
+    ``max_dev_rpm`` its peak (rpm), ``recovery_s`` the time from which it stays inside
+    `HILL_RECOVERY_BAND` of the uncontrolled drop (inf: not within the horizon)."""
+
+    iae_rpm_s: np.ndarray
+    max_dev_rpm: np.ndarray
+    recovery_s: np.ndarray
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """Quantised gains (N, 3) with their step metrics, margins and penalised cost.
+
+    ``hill`` and ``duty_noise`` (duty std from the measurement's noise) are computed for the
+    ride objective and when `evaluate` is asked for ``full`` figures (None otherwise);
+    ``feasible`` says where every hard limit (`Limits`) holds.
+    """
+
+    gains: np.ndarray
+    metrics: closedloop.StepMetrics
+    margins: discrete.Margins
+    cost: np.ndarray
+    run: closedloop.LoopRun = field(repr=False)
+    hill: HillMetrics | None = None
+    duty_noise: np.ndarray | None = None
+    feasible: np.ndarray | None = None
+    hill_run: closedloop.LoopRun | None = field(default=None, repr=False)
+
+    def row(self, j: int) -> dict:
+        """Candidate ``j``'s figures as floats: step metrics, margins, Ms, hill and noise."""
+        out = self.metrics.row(j)
+        out.update(kp=float(self.gains[j, 0]), ki=float(self.gains[j, 1]),
+                   kd=float(self.gains[j, 2]),
+                   gain_margin_db=float(self.margins.gain_margin_db[j]),
+                   phase_margin_deg=float(self.margins.phase_margin_deg[j]),
+                   ms=float(self.margins.ms[j]), cost=float(self.cost[j]))
+        if self.hill is not None and self.duty_noise is not None:
+            out.update(hill_iae_rpm_s=float(self.hill.iae_rpm_s[j]),
+                       hill_max_dev_rpm=float(self.hill.max_dev_rpm[j]),
+                       hill_recovery_s=float(self.hill.recovery_s[j]),
+                       duty_noise=float(self.duty_noise[j]))
+        return out
+
+
+def quantise(gains: np.ndarray) -> np.ndarray:
+    """Gains (N, 3) -> q23 integers (N, 3), clipped into the firmware's ranges."""
+    q = np.rint(np.asarray(gains, float) * _Q23)
+    return np.clip(q, 0, _GAIN_MAX * _Q23 - 1).astype(np.int64)
+
+
+def evaluate(problem: Problem, gains: np.ndarray, record: bool = False,
+             full: bool = False) -> Evaluation:
+    """Score gain sets (rows kp, ki, kd in physical units) on the fixed-point loop.
+
+    ``record`` keeps the runs' traces (``Evaluation.run``), for plots; ``full`` adds the hill
+    and the duty noise to a paper objective's figures (the ride objective always has them).
+    """
+    q = quantise(np.atleast_2d(gains))
+    sg = closedloop.swarm_gains(q[:, 0], q[:, 1], q[:, 2], problem.config)
+    start = problem.start()
+    run = closedloop.simulate(problem.plant, sg, problem.setpoint_q4(), problem.config,
+                              step_rpm=problem.setpoint_rpm, record=record, start=start)
+    m = run.metrics
+    ctl = sg.controller_tf()
+    mg = discrete.margins(problem.plant, ctl, problem.config.delay_samples)
+    hill = noise = hill_run = None
+    ride = problem.objective == "ride"
+    if ride or full:
+        try:
+            hill, hill_run = _hill(problem, sg, start)
+        except ValueError:  # a paper step to a speed the loop cannot hold on a hill
+            if ride:
+                raise
+            nan = np.full(sg.size, np.nan)
+            hill = HillMetrics(nan, nan, nan)
+        gain = discrete.duty_noise_gain(problem.plant, ctl, problem.config.delay_samples)
+        noise = np.full_like(gain, np.inf)
+        np.multiply(problem.ride.noise_rpm, gain, out=noise, where=np.isfinite(gain))
+    if ride:
+        drop = closedloop.dc_gain(problem.plant) * abs(problem.ride.hill_duty)
+        base = (m.itae + problem.ride.hill_weight * hill.iae_rpm_s / drop
+                + problem.ride.noise_weight * noise)
+        cost = base * _penalty(m, mg, problem) * _reference_penalty(m, hill, problem)
+    else:
+        cost = m.objective(problem.objective) * _penalty(m, mg, problem)
+    misses = _hard_misses(m, mg, problem)
+    cost = cost * (1.0 + _HARD_WEIGHT * misses)  # 1 where there are no limits
+    return Evaluation(q / _Q23, m, mg, np.where(mg.stable, cost, np.inf), run, hill, noise,
+                      mg.stable & (misses == 0), hill_run if record else None)
+
+
+def _hill(problem: Problem, sg: closedloop.SwarmGains,
+          start: closedloop.OperatingPoint) -> tuple[HillMetrics, closedloop.LoopRun]:
+    """The hill from the operating point ``start`` (the step's start; rest has no hill to
+    hold, so a step from rest takes its hill at the setpoint's operating point)."""
+    if start.rpm == 0:
+        start = closedloop.operating_point(problem.plant, problem.config, problem.setpoint_rpm)
+    if not 0 <= start.duty_q27 / DUTY_ONE - problem.ride.hill_duty <= (
+            problem.config.out_max_q27 / DUTY_ONE):
+        raise ValueError(f"holding {start.rpm:g} rpm on the hill needs more than the duty "
+                         "limit")
+    steps = int(round(problem.horizon_s * problem.config.rate_hz))
+    run = closedloop.simulate(problem.plant, sg, np.full(steps, start.rpm_q4), problem.config,
+                              start=start, load_duty=problem.ride.hill_duty)
+    measured = np.rint(np.clip(run.rpm * 16.0, -RPM_MAX_Q4, RPM_MAX_Q4)) / 16.0
+    dev = np.abs(measured - start.rpm_q4 / 16.0)
+    dt = problem.config.dt_s
+    band = HILL_RECOVERY_BAND * closedloop.dc_gain(problem.plant) * abs(problem.ride.hill_duty)
+    outside = dev > band
+    last = np.where(outside.any(axis=0), steps - 1 - np.argmax(outside[::-1], axis=0), -1)
+    recovery = np.where(last >= steps - 1, np.inf, (last + 1) * dt)
+    return HillMetrics(dev.sum(axis=0) * dt, dev.max(axis=0), recovery), run
+
+
+def _hard_misses(m: closedloop.StepMetrics, mg: discrete.Margins,
+                 problem: Problem) -> np.ndarray:
+    """Each candidate's relative violation of the hard limits (0 where all hold)."""
+    lim = problem.limits
+    if lim is None:
+        return np.zeros_like(m.itae)
+    with np.errstate(invalid="ignore"):
+        miss = np.maximum(0.0, mg.ms - lim.max_ms) / lim.max_ms
+        miss += np.maximum(0.0, lim.min_gain_margin_db - mg.gain_margin_db) / max(
+            lim.min_gain_margin_db, 1.0)
+        miss += np.maximum(0.0, lim.min_phase_margin_deg - mg.phase_margin_deg) / max(
+            lim.min_phase_margin_deg, 1.0)
+    miss = np.where(np.isfinite(miss), miss, 1e6)
+    return miss + np.where(np.isfinite(m.settling_time_s), 0.0, 1.0)
+
+
+def _reference_penalty(m: closedloop.StepMetrics, hill: HillMetrics,
+                       problem: Problem) -> np.ndarray:
+    """A search's penalty for being worse than the reference on the step or the hill."""
+    ref = problem.ride.reference
+    if ref is None:
+        return np.ones_like(m.itae)
+    worse = (np.maximum(0.0, m.itae / ref[0] - 1.0)
+             + np.maximum(0.0, hill.iae_rpm_s / ref[1] - 1.0))
+    # a step, not a slope, at the reference: slightly worse than it is never cheaper
+    return np.where(worse > 0, 2.0 + _HARD_WEIGHT * worse, 1.0)
+
+
+def _penalty(m: closedloop.StepMetrics, mg: discrete.Margins, problem: Problem) -> np.ndarray:
+    c = problem.constraints
+    over = np.maximum(0.0, m.overshoot_percent - c.max_overshoot_percent) / 100.0
+    over += np.maximum(0.0, c.min_gain_margin_db - mg.gain_margin_db) / c.min_gain_margin_db
+    over += np.maximum(0.0, c.min_phase_margin_deg - mg.phase_margin_deg) / (
+        c.min_phase_margin_deg)
+    if c.max_saturated_s is not None:
+        over += np.maximum(0.0, m.saturated_s - c.max_saturated_s) / problem.horizon_s
+    return 1.0 + c.weight * over
+
+
+def ziegler_nichols(problem: Problem, rule: str = "pid") -> tuple[zn.Ultimate, zn.ZnGains]:
+    """Ku, Pu of the discrete loop and the gains of ``rule`` (clipped to the firmware's range)."""
+    ult = zn.discrete_ultimate(problem.plant, problem.config.delay_samples)
+    return ult, zn.tune(ult, rule)
+
+
+def default_bounds(problem: Problem) -> firefly.Bounds:
+    """Search bounds around the loop's scale: Ku and Pu of the discrete loop.
+
+    kp in [Ku/1000, Ku], ki in [Ku/(1000 Pu), 10 Ku/Pu], kd in [Ku Pu/10**5, Ku Pu/2], each
+    inside the firmware's range: wide enough to hold every classic tuning with decades to
+    spare, so the answer is not decided by the bounds.
+    """
+    ult = zn.discrete_ultimate(problem.plant, problem.config.delay_samples)
+    if not ult.finite:
+        raise ValueError("the discrete loop has no finite ultimate gain: give --bounds")
+    ku, pu = ult.ku, ult.pu_s
+    lower = np.array([ku / 1e3, ku / (1e3 * pu), ku * pu / 1e5])
+    upper = np.array([ku, 10.0 * ku / pu, ku * pu / 2.0])
+    top = _GAIN_MAX * (1.0 - 1e-6)
+    return firefly.Bounds.from_ranges(np.minimum(lower, top / 1e3), np.minimum(upper, top))
+
+
+@dataclass(frozen=True)
+class Search:
+    """A firefly search with the bounds it ended on: ``widened`` names each bound that the
+    optimum landed on and that was widened (x10) before searching again, e.g. "kp upper"."""
+
+    result: firefly.Result
+    bounds: firefly.Bounds
+    widened: tuple[str, ...]
+
+
+_EDGE = 0.01  # "on a bound": within 1 % of the range (in the search's own, log, units)
+_WIDEN = 10.0
+_NAMES = ("kp", "ki", "kd")
+
+
+def search(problem: Problem, bounds: firefly.Bounds | None = None,
+           settings: firefly.Settings | None = None, seed: int | None = 0,
+           progress: Callable[[int, int], None] | None = None,
+           max_widen: int = 3) -> Search:
+    """`tune_firefly`, then again with a bound widened x10 wherever the optimum lands on one
+    (up to ``max_widen`` times; never past the firmware's range), so that the bounds do not
+    decide the answer.  Given ``bounds`` are the user's and are kept as they are."""
+    b = default_bounds(problem) if bounds is None else bounds
+    widened: list[str] = []
+    top = _GAIN_MAX * (1.0 - 1e-6)
+    for attempt in range(max_widen + 1):
+        result = tune_firefly(problem, b, settings, seed, progress)
+        if bounds is not None or attempt == max_widen:
+            break
+        unit = b.to_unit(result.gains[None, :])[0]
+        lower, upper = b.lower.copy(), b.upper.copy()
+        for i in range(lower.size):
+            if unit[i] >= 1.0 - _EDGE and upper[i] < top[i]:
+                upper[i] = min(upper[i] * _WIDEN, top[i])
+                widened.append(f"{_NAMES[i]} upper")
+            elif unit[i] <= _EDGE and i < 2 and lower[i] > 0:  # kd -> 0 is a PI: fine
+                lower[i] = lower[i] / _WIDEN
+                widened.append(f"{_NAMES[i]} lower")
+        if np.array_equal(lower, b.lower) and np.array_equal(upper, b.upper):
+            break
+        b = firefly.Bounds.from_ranges(lower, upper)
+    return Search(result, b, tuple(widened))
+
+
+def tune_firefly(problem: Problem, bounds: firefly.Bounds | None = None,
+                 settings: firefly.Settings | None = None, seed: int | None = 0,
+                 progress: Callable[[int, int], None] | None = None) -> firefly.Result:
+    """Firefly search of the penalised objective on the fixed-point loop."""
+    b = default_bounds(problem) if bounds is None else bounds
+    settings = firefly.Settings() if settings is None else settings
+    return firefly.minimise(lambda g: evaluate(problem, g).cost, b, settings, seed, progress)

@@ -1,0 +1,85 @@
+"""``host trial`` on the emulator's paper plant (its exact G(s) is the model): good gains kept,
+unstable ones reverted by the board itself, and the model checks in front of both."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+
+import pytest
+from hosttools import ROOT, gains, host, one_line_error
+
+from hil_sim import plants
+from host.files import gainsfile, modelfile
+
+SPEED = 4
+KP_Q23, KI_Q23, KD_Q23 = 244409, 114790, 41133  # the paper demo's firefly set (test_paper_step)
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    out = tmp_path_factory.mktemp("trial")
+    scale = plants.PAPER_U_FS * plants.PAPER_Y_FS_RPM
+    modelfile.write_model(out / "model.json", modelfile.Model(
+        num=tuple(c * scale for c in plants.PAPER_NUM), den=plants.PAPER_DEN,
+        sample_rate_hz=200.0, operating_point_duty=0.27, operating_point_rpm=200.0,
+        fit_estimation_percent=100.0, fit_validation_percent=100.0))
+    gainsfile.write(out / "good.json", gains(KP_Q23, KI_Q23, KD_Q23))
+    gainsfile.write(out / "wild.json", gains(10 * KP_Q23, 4 * KI_Q23, KD_Q23))
+    return out
+
+
+@pytest.fixture(scope="module")
+def port():
+    sim = subprocess.Popen([sys.executable, "-m", "host", "sim", "--plant", "paper", "--fresh",
+                            "--speed", str(SPEED)], cwd=ROOT, stdout=subprocess.PIPE,
+                           stderr=subprocess.PIPE, text=True)
+    try:
+        path = sim.stdout.readline().strip()
+        assert path.startswith("/dev/"), sim.stderr.read()
+        yield path
+    finally:
+        sim.send_signal(signal.SIGINT)
+        try:
+            sim.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            sim.kill()
+
+
+def _trial(port, files, name, *extra):
+    return host("trial", port, str(files / name), "--model", str(files / "model.json"),
+                "--from-rpm", "200", "-o", str(files / f"{name}.csv"), "--json", *extra,
+                timeout=180)
+
+
+def test_unstable_gains_are_refused_on_the_model_and_reverted_by_the_board(port, files):
+    one_line_error(_trial(port, files, "wild.json"), "refusing to try", "on ", "--force")
+    r = _trial(port, files, "wild.json", "--force")
+    assert r.returncode == 3, r.stderr
+    last = r.stderr.strip().splitlines()[-1]
+    assert last.startswith("host: trial reverted: the board reverted the gains: "), r.stderr
+    result = json.loads(r.stdout)
+    assert result["kept"] is False and result["by"] == "board"
+    log = (files / "wild.json.csv").read_text().splitlines()
+    rows = [line.split(",") for line in log if line and line[0].isdigit()]
+    error = max(abs(float(row[2]) - float(row[3])) for row in rows)  # setpoint - rpm
+    print(f"\n[trial] unstable gains: largest speed error before the revert {error:.1f} rpm")
+    assert error < result["limit_rpm"] + 15  # caught near its limit at the latest
+    st = json.loads(host("status", port, "--json").stdout)
+    assert st["gains"]["kp_q23"] != 10 * KP_Q23  # the gains before the trial run again
+
+
+def test_good_gains_are_kept(port, files):
+    r = _trial(port, files, "good.json")
+    assert r.returncode == 0, r.stderr
+    result = json.loads(r.stdout)
+    assert result["kept"] is True, result
+    assert result["measured"]["itae"] <= 2 * result["predicted"]["itae"] + 0.003
+    st = json.loads(host("status", port, "--json").stdout)
+    assert st["gains"]["kp_q23"] == KP_Q23 and st["mode_name"] == "idle"
+
+
+def test_a_trial_needs_the_model(port, files):
+    one_line_error(host("trial", port, str(files / "good.json")), "--model MODEL.json")

@@ -1,0 +1,172 @@
+"""Firefly: reproducible, normalised, and better than Ziegler–Nichols on the board's loop."""
+
+import numpy as np
+import pytest
+
+from bench import bench_tune
+from host.tuning import closedloop, discrete, engine, firefly
+
+MOTOR = ([400.0], np.polymul([0.5, 1.0], [0.05, 1.0]))
+
+
+def _problem(horizon_s=3.0):
+    config = closedloop.LoopConfig()
+    plant = discrete.discretise(*MOTOR, config.rate_hz)
+    return engine.Problem(plant, config, setpoint_rpm=200.0, horizon_s=horizon_s)
+
+
+def test_bounds_map_both_ways_and_log_scale_spans_decades():
+    b = firefly.Bounds.from_ranges([1e-4, 0.0, 1e-3], [1e-1, 5.0, 5e-3])
+    assert list(b.log) == [True, False, False]
+    g = np.array([[1e-3, 2.5, 2e-3]])
+    assert np.allclose(b.to_gains(b.to_unit(g)), g)
+    assert b.to_unit(g)[0, 0] == pytest.approx(1 / 3)
+    with pytest.raises(ValueError):
+        firefly.Bounds.from_ranges([1.0], [0.5])
+
+
+def test_sphere_is_found_and_runs_are_reproducible():
+    b = firefly.Bounds.from_ranges([0, 0, 0], [1, 1, 1])
+    settings = firefly.Settings.table1(n_fireflies=20, generations=30)
+    calls = []
+
+    def sphere(g):
+        calls.append(len(g))
+        return np.sum((g - 0.3) ** 2, axis=1)
+
+    r1 = firefly.minimise(sphere, b, settings, seed=4)
+    r2 = firefly.minimise(sphere, b, settings, seed=4)
+    r3 = firefly.minimise(sphere, b, settings, seed=5)
+    assert np.array_equal(r1.gains, r2.gains) and r1.cost == r2.cost
+    assert not np.array_equal(r1.gains, r3.gains)
+    assert r1.cost < 5e-3  # random search with 620 samples gets ~5e-3
+    assert calls[:31] == [20] * 31 and r1.evaluations == 20 * 31
+    assert np.all(np.diff(r1.best_cost_per_generation) <= 0)
+
+
+def test_progress_is_reported_every_generation():
+    b = firefly.Bounds.from_ranges([0, 0], [1, 1])
+    seen = []
+    firefly.minimise(lambda g: g[:, 0], b, firefly.Settings.table1(n_fireflies=5, generations=4),
+                     progress=lambda done, total: seen.append((done, total)))
+    assert seen == [(k, 5) for k in range(1, 6)]
+    seen.clear()
+    settings = firefly.Settings(n_fireflies=5, generations=4, polish_steps=30, polish_points=4)
+    firefly.minimise(lambda g: g[:, 0] + g[:, 1], b, settings,
+                     progress=lambda done, total: seen.append((done, total)))
+    assert seen == [(k, 35) for k in range(1, 36)]  # every step, converged or not
+    assert settings.progress_steps == 35
+
+
+def test_starts_run_side_by_side_and_the_first_is_the_single_run():
+    """Each swarm its own stream, one call of the cost per generation for all of them: the
+    first swarm is exactly the paper's single run of the same seed, the others differ."""
+    problem = _problem()
+    calls = []
+
+    def cost(g):
+        calls.append(len(g))
+        return engine.evaluate(problem, g).cost
+
+    bounds = engine.default_bounds(problem)
+    single = firefly.minimise(cost, bounds, firefly.Settings.table1(), seed=7)
+    calls.clear()
+    three = firefly.minimise(cost, bounds, firefly.Settings(polish_steps=0), seed=7)
+    assert calls == [150] * 51 and three.evaluations == 3 * 2550
+    assert three.swarm_costs[0] == single.cost
+    assert len(set(three.swarm_costs)) == 3
+    assert three.cost == min(three.swarm_costs)
+    polished = firefly.minimise(cost, bounds, firefly.Settings(), seed=7)
+    assert np.array_equal(polished.swarm_costs, three.swarm_costs)
+    assert polished.cost <= three.cost
+    assert polished.evaluations <= firefly.Settings().evaluations
+    assert engine.evaluate(problem, polished.gains[None, :]).cost[0] == polished.cost
+
+
+def test_the_polish_converges_where_the_swarm_stops():
+    """On a narrow valley the swarm alone stops short; the polish takes it to the floor."""
+    b = firefly.Bounds.from_ranges([0, 0, 0], [1, 1, 1])
+
+    def valley(g):
+        return (g[:, 0] - 0.3) ** 2 + 1e4 * (g[:, 1] - g[:, 0] ** 2) ** 2 + np.abs(g[:, 2] - 0.7)
+
+    swarm = firefly.minimise(valley, b, firefly.Settings(polish_steps=0), seed=3)
+    polished = firefly.minimise(valley, b, firefly.Settings(), seed=3)
+    assert polished.cost < 0.1 * swarm.cost
+    assert polished.cost < 1e-5
+
+
+def _attract(x, i, j, beta0, gamma):
+    return x[i] + beta0 * np.exp(-gamma * np.sum((x[i] - x[j]) ** 2)) * (x[j] - x[i])
+
+
+def test_moves_are_the_documented_update():
+    rng = np.random.default_rng(2)
+    x0 = rng.random((6, 2))
+    costs = np.array([0.0, 0.0, 1.0, 2.0, 2.0, 3.0])  # sorted, with ties
+    eps = 2.0 * rng.random((6, 2)) - 1.0
+    want = x0.copy()
+    for j in range(6):  # sequential: towards where j is now
+        for i in range(6):
+            if costs[i] > costs[j]:
+                want[i] = _attract(want, i, j, 0.5, 0.5)
+    want[2:] += 0.1 * eps[2:]  # one random step for each that moved
+    want[0] += 0.1 / 20 * eps[0]  # the brightest's small walk; its tie (1) stays put
+    got = x0.copy()
+    firefly._move(got, costs, 0.1, 0.5, 0.5, eps)
+    assert np.allclose(got, np.clip(want, 0.0, 1.0), rtol=0, atol=1e-15)
+
+    jitter = rng.random((6, 6, 2)) - 0.5  # fa_ndim.m: start positions, a kick per move
+    want = x0.copy()
+    for j in range(6):
+        for i in range(6):
+            if costs[i] > costs[j]:
+                beta = 0.5 * np.exp(-0.5 * np.sum((want[i] - x0[j]) ** 2))
+                want[i] += beta * (x0[j] - want[i]) + 0.1 * jitter[j, i]
+    got = x0.copy()
+    firefly._move_reference(got, costs, 0.1, 0.5, 0.5, jitter)
+    assert np.allclose(got, np.clip(want, 0.0, 1.0), rtol=0, atol=1e-15)
+
+
+def test_sequential_moves_beat_fa_ndims_on_the_board_loop():
+    problem = _problem()
+    fa_ndim = firefly.Settings(reference=True, alpha_final_fraction=0.1)
+    ours = [engine.tune_firefly(problem, settings=firefly.Settings.table1(), seed=s).cost
+            for s in range(3)]
+    theirs = [engine.tune_firefly(problem, settings=fa_ndim, seed=s).cost for s in range(3)]
+    assert np.median(ours) < np.median(theirs)
+
+
+@pytest.mark.parametrize("name", ["reson2", "p3z1"])
+def test_the_default_search_lands_in_one_basin_from_seeds_not_chosen(name):
+    """On two of the plants the settings were chosen on (`bench.bench_tune.TUNING_PLANTS`;
+    the benchmark reports the others), the default search's 90th percentile of best cost is
+    within 1 % of its median over ten consecutive seeds fixed before the test first ran
+    (2000-2009: neither the benchmark's 0-39 nor the 1000-1039 the settings were chosen on).
+    The paper's single run fails it on both plants (see docs/tuning.md)."""
+    problem = bench_tune._problem(bench_tune.TUNING_PLANTS[name])
+    costs = np.array([engine.tune_firefly(problem, seed=s).cost for s in range(2000, 2010)])
+    assert np.percentile(costs, 90) <= 1.01 * np.median(costs), costs
+
+
+def test_firefly_beats_ziegler_nichols_on_the_fixed_point_loop():
+    problem = _problem()
+    best = engine.tune_firefly(problem, seed=0)  # the paper's Table 1 settings
+    ff = engine.evaluate(problem, best.gains[None, :])
+    for rule in ("pid", "pid-some-overshoot", "pid-no-overshoot"):
+        _, z = engine.ziegler_nichols(problem, rule)
+        ref = engine.evaluate(problem, [[z.kp, z.ki, z.kd]])
+        assert ff.cost[0] < ref.cost[0], rule
+        if ref.cost[0] == ref.metrics.itae[0]:  # ZN met every constraint: compare raw ITAE
+            assert ff.metrics.itae[0] < ref.metrics.itae[0], rule
+    assert ff.metrics.overshoot_percent[0] <= problem.constraints.max_overshoot_percent
+    assert ff.margins.phase_margin_deg[0] >= problem.constraints.min_phase_margin_deg
+
+
+def test_penalties_raise_the_cost_of_violating_gains():
+    problem = _problem()
+    ult, _ = engine.ziegler_nichols(problem)
+    ev = engine.evaluate(problem, [[0.9 * ult.ku, 1.0, 0.0], [0.01, 0.05, 0.0]])
+    assert ev.margins.gain_margin_db[0] < problem.constraints.min_gain_margin_db
+    assert ev.cost[0] > ev.metrics.itae[0] * 1.5
+    assert ev.cost[1] == pytest.approx(ev.metrics.itae[1])
