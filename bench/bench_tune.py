@@ -11,10 +11,10 @@
   rpm/duty, 200 rpm step, on the board's loop, numba-compiled, warm, timed alternately
   (median of several runs, wall and CPU: the machine is shared), the first call apart;
 * (a) the same closed loop and step figures candidate by candidate as plain Python: the
-  reference driver `closedloop._loop` run without numba (`closedloop.simulate(...,
-  compiled=False)`; the compiled run's `_lockstep` runs the same step functions time-major, to
-  the same bits), on a few candidates, extrapolated per evaluation (median of 3 runs; the
-  margins left out);
+  reference driver `kernels.loop` run without numba (`closedloop.simulate(...,
+  compiled=False)`; the compiled run's `kernels.lockstep` runs the same step functions
+  time-major, to the same bits), on a few candidates, extrapolated per evaluation (median of 3
+  runs; the margins left out);
 * (b) python-control's step_response per candidate for the ideal continuous PID;
 * the paper's configuration (`_quality`): best cost at 2 550 evaluations, median over 5
   seeds, on the motor and the paper's plant (output read as 100 rpm per unit, so that rpm_q4
@@ -35,7 +35,7 @@ from typing import NamedTuple
 import numpy as np
 from scipy import optimize
 
-from host.tuning import closedloop, discrete, engine, firefly
+from host.tuning import closedloop, discrete, engine, firefly, kernels, loopconfig
 
 SEEDS = range(5)
 WARM_RUNS = 5
@@ -90,14 +90,14 @@ TUNING_SEEDS = range(1000, 1040)
 
 def _problem(plant: Plant = PLANTS["motor"]) -> engine.Problem:
     """The step `host tune` scores by default (`engine.Problem`'s defaults) on ``plant``."""
-    config = closedloop.LoopConfig(delay_samples=plant.delay_samples)
+    config = loopconfig.LoopConfig(delay_samples=plant.delay_samples)
     discrete_plant = discrete.discretise(plant.num, plant.den, config.rate_hz)
     return engine.Problem(discrete_plant, config, setpoint_rpm=plant.setpoint_rpm)
 
 
 def _plain_python_s(problem: engine.Problem, q23: np.ndarray) -> float:
     """Seconds per candidate of the loop and its figures as plain Python."""
-    sg = closedloop.swarm_gains(q23[:, 0], q23[:, 1], q23[:, 2], problem.config)
+    sg = loopconfig.swarm_gains(q23[:, 0], q23[:, 1], q23[:, 2], problem.config)
     t0 = time.perf_counter()
     closedloop.simulate(problem.plant, sg, problem.setpoint_q4(), problem.config,
                         step_rpm=problem.setpoint_rpm, record=False, compiled=False)
@@ -298,7 +298,7 @@ def _cache_hits() -> int:
 
     if not jit.COMPILED:
         return 0
-    return int(sum(sum(k.stats.cache_hits.values()) for k in (closedloop._lockstep,)))
+    return int(sum(sum(k.stats.cache_hits.values()) for k in (kernels.lockstep,)))
 
 
 def raw_units_last_improvement(seed: int = 0) -> int:

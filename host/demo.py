@@ -28,6 +28,8 @@ import subprocess
 import sys
 import time
 
+from host import plots
+
 FIGURES = (("rise_time_s", "rise s"), ("settling_time_s", "settle s"),
            ("overshoot_percent", "overshoot %"), ("itae", "ITAE s^2"), ("peak_duty", "peak duty"))
 # predicted by the tuner only: the board's hill is not measured here
@@ -179,77 +181,10 @@ def _fmt(x) -> str:
     return "-" if x is None else f"{x:.4g}" if not isinstance(x, str) else x
 
 
-def plots(out: pathlib.Path, gains: dict, methods: list[str]) -> None:
-    steps_plot(out, methods, "")
-    steps_plot(out, methods, "_small")
-    bode(out, gains, methods)
-
-
-def steps_plot(out: pathlib.Path, methods: list[str], tag: str) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from host.files.runlog import read_run
-
-    fig, (ax, ax_duty) = plt.subplots(2, 1, sharex=True, figsize=(8, 6),
-                                      gridspec_kw={"height_ratios": [3, 1]})
-    for method in methods:
-        log = read_run(out / f"step{tag}_{method}.csv")
-        ax.plot(log.t_s, log.rpm, label=method)
-        ax_duty.plot(log.t_s, log.duty * 100, label=method)
-    ax.plot(log.t_s, log.setpoint_rpm, "k--", lw=0.8, label="setpoint")
-    ax.set_ylabel("rpm")
-    ax.legend()
-    ax.grid(alpha=0.3)
-    ax_duty.set_ylabel("duty %")
-    ax_duty.set_xlabel("t (s)")
-    ax_duty.grid(alpha=0.3)
-    fig.suptitle("measured step responses on the emulator"
-                 + (" (small signal, from steady state)" if tag else " (from rest)"))
-    fig.savefig(out / f"steps{tag}.png", dpi=100)
-    plt.close(fig)
-
-
-def bode(out: pathlib.Path, gains: dict, methods: list[str]) -> None:
-    """The loop gain L = C(z) z^-1 G(z) of each method, as the tuner models it."""
-    import matplotlib.pyplot as plt
-    import numpy as np
-
-    from firmware.fixedpoint import gain_to_q23
-    from firmware.pid import coefficients
-    from host.files.modelfile import read_model
-    from host.tuning import discrete
-
-    model = read_model(out / "model.json")
-    rate_hz, d_filter_hz = gains["rate_hz"], gains["d_filter_hz"]
-    plant = discrete.discretise(model.num, model.den, rate_hz)
-    w = discrete.frequency_grid(plant.dt_s)
-    fig, (ax_mag, ax_ph) = plt.subplots(2, 1, sharex=True, figsize=(8, 6))
-    for method in methods:
-        row = gains["methods"][method]
-        kp, ki_step, ki_shift, pole, kd_step = coefficients(
-            gain_to_q23(row["kp"]), gain_to_q23(row["ki"]), gain_to_q23(row["kd"]),
-            rate_hz, d_filter_hz)
-        ctl = discrete.ControllerTf(np.array([kp / 2**23]),
-                                    np.array([ki_step / 2 ** (23 + ki_shift)]),
-                                    np.array([kd_step / 2**23]), pole / 2**14)
-        loop = ctl.response(w, plant.dt_s)[0] * discrete.plant_response(plant, w, 1)
-        ax_mag.semilogx(w, 20 * np.log10(np.abs(loop)), label=method)
-        ax_ph.semilogx(w, np.degrees(np.unwrap(np.angle(loop))), label=method)
-    ax_mag.axhline(0, color="k", lw=0.6)
-    ax_ph.axhline(-180, color="k", lw=0.6)
-    ax_mag.set_ylabel("|L| dB")
-    ax_ph.set_ylabel("phase deg")
-    ax_ph.set_xlabel("rad/s")
-    ax_mag.legend()
-    for a in (ax_mag, ax_ph):
-        a.grid(alpha=0.3, which="both")
-    fig.suptitle(f"loop gain at {rate_hz} Hz (identified plant, firmware controller, 1 sample "
-                 "delay)")
-    fig.savefig(out / "bode.png", dpi=100)
-    plt.close(fig)
+def draw(out: pathlib.Path, gains: dict, methods: list[str]) -> None:
+    plots.demo_steps(out, methods, "")
+    plots.demo_steps(out, methods, "_small")
+    plots.demo_bode(out, gains, methods)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -277,7 +212,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"ebike-tune demo: plant {args.plant}, output in {args.out}/")
     try:
         result = run_chain(args.plant, args.out, args.speed, args.rpm, small, wanted)
-        plots(args.out, result["gains"], sorted(set(result["measured"])
+        draw(args.out, result["gains"], sorted(set(result["measured"])
                                                 & set(result["small"]["measured"])))
     except DemoError as exc:
         print(f"demo: {exc}", file=sys.stderr)

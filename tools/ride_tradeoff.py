@@ -15,7 +15,7 @@ import argparse
 
 import numpy as np
 
-from host.tuning import closedloop, discrete, engine, rules
+from host.tuning import discrete, engine, loopconfig, rules
 
 PLANTS = {  # duty -> rpm, DC gain 400, loop delay samples
     "lag 0.4 s + 0.03 s": ([400.0], np.polymul([0.4, 1], [0.03, 1]), 1),
@@ -30,7 +30,7 @@ HORIZON_S = 5.0
 
 
 def problem(num, den, delay, max_ms, hill_weight) -> engine.Problem:
-    config = closedloop.LoopConfig(delay_samples=delay)
+    config = loopconfig.LoopConfig(delay_samples=delay)
     plant = discrete.discretise(num, den, config.rate_hz)
     noise = engine.hall_noise_rpm(200.0, 23, 6, 20.0)
     return engine.Problem(plant, config, 210.0, HORIZON_S, "ride", from_rpm=200.0,

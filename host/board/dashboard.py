@@ -26,7 +26,7 @@ from host.board import link as linkmod
 from host.errors import HostError
 from host.files.gainsfile import Gains
 from host.files.modelfile import Model
-from host.tuning import closedloop, discrete, engine
+from host.tuning import discrete, engine, loopconfig
 
 REFRESH_MS = 50  # 20 Hz page updates; every row goes to the page, none is skipped
 STATUS_MS = 1000
@@ -38,7 +38,7 @@ def predict(model: Model, gains: Gains, from_rpm: float, to_rpm: float,
             seconds: float) -> tuple[np.ndarray, np.ndarray]:
     """The tuner's step response (t s, rpm) of ``gains`` on ``model``: the firmware's
     fixed-point loop (`engine.evaluate`), from ``from_rpm`` held steady to ``to_rpm``."""
-    config = closedloop.LoopConfig(rate_hz=gains.rate_hz, d_filter_hz=gains.d_filter_hz,
+    config = loopconfig.LoopConfig(rate_hz=gains.rate_hz, d_filter_hz=gains.d_filter_hz,
                                    **{k: v for k, v in (
                                        ("duty_max_pct", gains.duty_max_pct),
                                        ("duty_slew_pct_per_s", gains.duty_slew_pct_per_s))

@@ -55,8 +55,6 @@ HYSTERESIS_NOISE = 3.0  # default hysteresis: this times the speed's largest ste
 RESOLUTION_RPM = 1 / RPM_ONE
 RESOLUTION_STEPS = 16  # an oscillation within this many resolution steps is warned about
 STOPPING_FAULTS = protocol.FAULT_ESTOP | protocol.FAULT_HALL | protocol.FAULT_BRAKE
-D_FILTER_HZ = 20  # the firmware's derivative filter (firmware.app Config.d_filter_hz)
-PREDICTION_HORIZON_S = 10.0
 METHOD = "relay-zn"
 BOARD_ABORTS = {
     excite.RELAY_ABORT_OVERSPEED: "over-speed",
@@ -178,55 +176,17 @@ def warnings(a_rpm: float, eps: float, ult: zn.Ultimate, board: dict) -> list[st
     return out
 
 
-def fopdt(static_gain: float, ult: zn.Ultimate) -> tuple[float, float]:
-    """(tau_s, dead_time_s) of K e^(-L s) / (tau s + 1) through the relay's Nyquist point."""
-    w = ult.w180_rad_s
-    kk = static_gain * ult.ku
-    if not kk > 1:
-        raise HostError(f"static gain {static_gain:.4g} rpm/duty times Ku {ult.ku:.4g} is not "
-                        "above 1: the relay point and the steady states disagree")
-    tau_s = math.sqrt(kk * kk - 1) / w
-    return tau_s, (math.pi - math.atan(w * tau_s)) / w
-
-
-def predict(static_gain: float, ult: zn.Ultimate, row: zn.ZnGains, rate_hz: int,
-            setpoint_rpm: float) -> dict:
-    """gains.json's method row: the ZN gains scored on the FOPDT model in the firmware's loop."""
-    import numpy as np
-
-    from host.tuning import closedloop, discrete, engine
-
-    tau_s, dead_s = fopdt(static_gain, ult)
-    dt_s = 1.0 / rate_hz
-    # the loop itself has one sample of delay and the hold's half sample
-    extra = max(0, round((dead_s - 1.5 * dt_s) / dt_s))
-    config = closedloop.LoopConfig(rate_hz=rate_hz, d_filter_hz=D_FILTER_HZ,
-                                   delay_samples=1 + extra)
-    problem = engine.Problem(discrete.discretise([static_gain], [tau_s, 1.0], rate_hz), config,
-                             setpoint_rpm, PREDICTION_HORIZON_S)
-    ev = engine.evaluate(problem, np.array([[row.kp, row.ki, row.kd]]))
-    m, mg = ev.metrics.row(0), ev.margins
-    if not mg.stable[0]:  # gains.json has no way to say so (-inf would be written as null)
-        raise HostError(f"the {row.rule} gains are unstable on the model fitted to the test "
-                        f"(tau {tau_s:.3g} s, dead time {dead_s:.3g} s): no gains file written")
-    kp, ki, kd = (float(g) for g in ev.gains[0])
-    return {"kp": kp, "ki": ki, "kd": kd,
-            **{k: m[k] for k in ("rise_time_s", "settling_time_s", "overshoot_percent",
-                                 "steady_state_error", "itae", "iae", "peak_duty")},
-            "gain_margin_db": float(mg.gain_margin_db[0]),
-            "phase_margin_deg": float(mg.phase_margin_deg[0]),
-            "model": {"tau_s": tau_s, "dead_time_s": dead_s, "static_gain": static_gain}}
-
-
 def write_gains(path: str, row: dict, rate_hz: int, setpoint_rpm: float, csv_path: str) -> None:
+    from host.tuning import relay  # numpy, numba: only to write the gains
+
     q23 = [round(row[k] * (1 << 23)) for k in ("kp", "ki", "kd")]
     digest = hashlib.sha256(open(csv_path, "rb").read()).hexdigest()
     objective = {"name": "none: Ziegler-Nichols PID rule from a relay test",
-                 "horizon_s": PREDICTION_HORIZON_S, "setpoint_rpm": setpoint_rpm,
+                 "horizon_s": relay.PREDICTION_HORIZON_S, "setpoint_rpm": setpoint_rpm,
                  "units": "predicted on a first-order-plus-dead-time fit of the test"}
     method_row = {k: v for k, v in row.items() if k in gainsfile.METHOD_FIELDS}
-    gainsfile.write(path, gainsfile.Gains(*q23, METHOD, rate_hz, D_FILTER_HZ, objective, digest,
-                                          {METHOD: method_row}))
+    gainsfile.write(path, gainsfile.Gains(*q23, METHOD, rate_hz, relay.D_FILTER_HZ, objective,
+                                          digest, {METHOD: method_row}))
 
 
 def _steady(lnk, info, rpm: float, settle_s: float, timeout_s: float) -> settle.Steady:
@@ -343,8 +303,10 @@ def command(port: str, amplitude: float, hysteresis_rpm: float | None, setpoint_
         if abs(dd) < 1e-3:
             raise HostError("the duty hardly differs between 80 % and 100 % of the setpoint: "
                             f"no static gain to model the loop with; {output} not written")
-        row = predict((op.rpm - low.rpm) / dd, ult, zn.tune(ult, "pid"), info.rate_hz,
-                      setpoint_rpm)
+        from host.tuning import relay
+
+        row = relay.predict((op.rpm - low.rpm) / dd, ult, zn.tune(ult, "pid"), info.rate_hz,
+                            setpoint_rpm)
         write_gains(output, row, info.rate_hz, setpoint_rpm, csv_path)
         click.echo(f"{output}: method {METHOD}; predicted on K e^-Ls/(tau s + 1), "
                    f"K {row['model']['static_gain']:.4g} rpm/duty, "

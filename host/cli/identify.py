@@ -62,7 +62,9 @@ def command(ctx: click.Context, run_csv: Path, poles: int, zeros: int, auto_orde
     for check, reason in model.gate_failures:
         click.echo(f"host: warning: {run_csv}: fit gate ({check}): {reason}", err=True)
     if plot is not None:
-        _plot(result, plot)
+        from host import plots
+
+        plots.identification(result, plot)
     if as_json:
         click.echo(json.dumps(modelfile.to_dict(model), indent=2))
     else:
@@ -151,38 +153,4 @@ def _table(result, model, output: Path) -> str:
     width = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
 
-
-def _plot(result, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from matplotlib import pyplot as plt
-
-    from host.files.atomic import atomic_open
-
-    rec, split = result.record, result.split
-    fig, (ax_rpm, ax_duty) = plt.subplots(2, 1, sharex=True, figsize=(9, 6),
-                                          gridspec_kw={"height_ratios": [3, 1]})
-    for part, label in ((slice(0, split), "estimation"), (slice(split, None), "validation")):
-        fit = (result.fit_estimation_percent if label == "estimation"
-               else result.fit_validation_percent)
-        ax_rpm.plot(rec.t_s[part], rec.rpm[part], lw=0.6, color="0.55" if label == "estimation"
-                    else "0.3", label=f"measured ({label})")
-        ax_rpm.plot(rec.t_s[part], result.rpm_sim[part], lw=1.0,
-                    label=f"simulated ({label}, fit {fit:.1f} %)")
-    ax_rpm.axvline(rec.t_s[split], color="k", ls=":", lw=0.8)
-    ax_rpm.set_ylabel("rpm")
-    ax_rpm.legend(loc="best", fontsize=8)
-    ax_duty.step(rec.t_s, rec.duty, where="post", lw=0.7)
-    ax_duty.set_ylabel("duty")
-    ax_duty.set_xlabel("t (s)")
-    fig.tight_layout()
-    fmt = path.suffix.lstrip(".").lower() or "png"
-    try:
-        with atomic_open(path, "wb") as f:
-            fig.savefig(f, format=fmt, dpi=120)
-    except (OSError, ValueError) as exc:
-        raise HostError(f"cannot write plot {path}: {exc}") from exc
-    finally:
-        plt.close(fig)
 

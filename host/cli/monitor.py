@@ -24,7 +24,7 @@ HALL_EVERY_S = 0.5  # status polls for the hall state
 WIDTH = 79
 
 
-def _line(row: tuple, basic: bool, hall: str, lost: int, damaged: int, rate_hz: float) -> str:
+def format_line(row: tuple, basic: bool, hall: str, lost: int, damaged: int, rate_hz: float) -> str:
     _, sp, rpm, duty, mask, _ = row
     names = ",".join(faults.names(mask, basic)) or "-"
     text = (f"sp {sp:6.1f} rpm {rpm:6.1f} duty {duty * 100:5.1f}% hall {hall:<12} "
@@ -83,7 +83,7 @@ def _show(lnk: linkmod.Link, tracker: telemetry.Tracker, seconds: float | None) 
             last_hall = now
         if now - last_draw >= REFRESH_S:
             rate = tracker.frames / (now - t0)
-            text = _line(row, frame.ftype == protocol.T_TELEM, hall, tracker.lost,
+            text = format_line(row, frame.ftype == protocol.T_TELEM, hall, tracker.lost,
                          lnk.decoder.bad_frames(), rate)
             click.echo("\r" + text, err=True, nl=False)
             last_draw = now

@@ -17,122 +17,14 @@ import math
 import click
 import numpy as np
 
-from firmware.fixedpoint import DUTY_ONE, RPM_MAX_Q4, RPM_ONE
-from host import faults
-from host.board import capture, motion, settle
+from firmware.fixedpoint import RPM_MAX_Q4, RPM_ONE
+from host import faults, plots
+from host.board import capture, experiments, motion, settle
 from host.board import link as linkmod
 from host.errors import HostError
-from host.files.atomic import atomic_open
-from host.files.runlog import RunLog, read_run
+from host.files.runlog import read_run
 
-STANDSTILL_BAND_RPM = 1.0
-STANDSTILL_TIMEOUT_S = 30.0  # a hub coasting down from speed with a rider takes a while
-STEADY_BAND_RPM = 2.0  # at least; 1 % of R0 above 200 rpm (host excite's band)
-# The tuner starts the step in steady state, and an ITAE over T seconds counts a residual offset
-# c (a fraction of the step) as about c T^2 / 2: 0.3 % of a 10 rpm step is 0.006 over 2 s, a
-# fifth of a good tuning's ITAE there.  So the mean must hold R0 to 0.1 % of the step (an
-# integral loop's mean reading converges to the setpoint exactly; noise widens it,
-# host.board.settle).
-STEADY_OF_STEP = 1e-3
-STEADY_WINDOW_MAX_S = 5.0  # at R0: the window is as long as the step is measured, up to this
-STANDSTILL_WINDOW_S = 1.0
-STEADY_TIMEOUT_S = 60.0  # a slow loop (the paper's plant) needs ~10-30 s of board time
 RPM_MAX = RPM_MAX_Q4 / RPM_ONE
-PRE_STEP_S = 0.1  # standstill or R0 recorded before the step: the log shows where it starts
-
-# figure -> (label, unit) in the order printed
-FIGURES = {
-    "rise_time_s": ("rise time 10-90 %", "s"),
-    "settling_time_s": ("settling time (2 % band)", "s"),
-    "overshoot_percent": ("overshoot", "%"),
-    "steady_state_error": ("steady-state error (r - rpm_end) / r", "1"),
-    "steady_state_error_rpm": ("steady-state error", "rpm"),
-    "itae": ("ITAE = integral t |e| / r dt", "s^2"),
-    "iae": ("IAE = integral |e| / r dt", "s"),
-    "peak_duty": ("peak duty", "1"),
-}
-
-
-class StepWatch:
-    """Steps the setpoint after ``PRE_STEP_S`` of recorded standstill, finds the step in the
-    stream (the first row at the new setpoint) and ends the capture ``seconds`` later."""
-
-    def __init__(self, lnk: linkmod.Link, rpm: float, seconds: float):
-        self.lnk, self.rpm, self.seconds = lnk, rpm, seconds
-        self.sent = False
-        self.t_step_s: float | None = None
-
-    def __call__(self, row) -> str | None:
-        if not self.sent and row.t_s >= PRE_STEP_S:
-            settle.set_setpoint(self.lnk, self.rpm)
-            self.sent = True
-        if self.t_step_s is None and abs(row.setpoint_rpm - self.rpm) < 0.5 / RPM_ONE:
-            self.t_step_s = row.t_s
-        if self.t_step_s is not None and row.t_s - self.t_step_s >= self.seconds:
-            return capture.COMPLETED
-        return None
-
-
-def step_figures(run: RunLog, rpm: float, rate_hz: int, from_rpm: float = 0.0) -> dict:
-    """The step's figures from a run log: `host.tuning.closedloop.step_metrics` on the measured
-    speed, of the change ``from_rpm`` -> ``rpm``.
-
-    The log is cut at the first row at the new setpoint (t = 0) and resampled on the board's
-    control period (lost frames interpolated; the count is reported).
-    """
-    from host.tuning import closedloop  # scipy: only once there is something to measure
-
-    at = np.nonzero(np.abs(run.setpoint_rpm - rpm) < 0.5 / RPM_ONE)[0]
-    if at.size == 0:
-        raise HostError(f"the log never shows the setpoint at {rpm:g} rpm: no step to measure")
-    t0 = run.t_s[at[0]]
-    t = run.t_s[at[0]:] - t0
-    dt = 1.0 / rate_hz
-    grid = np.arange(0.0, t[-1] + dt / 2, dt)
-    if grid.size < 2:
-        raise HostError("the log ends at the step: nothing to measure")
-    speed = np.interp(grid, t, run.rpm[at[0]:])
-    duty = np.interp(grid, t, run.duty[at[0]:])
-    loop = closedloop.LoopRun(t_s=grid, rpm=speed[:, None],
-                              rpm_q4=np.rint(speed * RPM_ONE).astype(np.int64)[:, None],
-                              duty_q27=np.rint(duty * DUTY_ONE).astype(np.int64)[:, None],
-                              config=closedloop.LoopConfig(rate_hz=rate_hz))
-    figures = closedloop.step_metrics(loop, rpm, from_rpm).row(0)
-    figures["steady_state_error_rpm"] = figures["steady_state_error"] * (rpm - from_rpm)
-    return {"setpoint_rpm": rpm, "from_rpm": from_rpm, "horizon_s": round(float(grid[-1]), 6),
-            "start_rpm": float(run.rpm[at[0]]), "samples": int(grid.size),
-            "lost_frames": int(run.lost_before[at[0]:].sum()) if "lost_before" in run.columns
-            else 0, **{k: figures[k] for k in FIGURES}}
-
-
-def plot(path: str, run: RunLog, title: str) -> None:
-    """rpm and setpoint against time, and duty below; written atomically."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    from matplotlib import pyplot as plt
-
-    fig, (ax_rpm, ax_duty) = plt.subplots(2, 1, sharex=True, figsize=(8, 5.5),
-                                          gridspec_kw={"height_ratios": [2, 1]})
-    ax_rpm.plot(run.t_s, run.setpoint_rpm, label="setpoint", color="0.4", drawstyle="steps-post")
-    ax_rpm.plot(run.t_s, run.rpm, label="rpm")
-    ax_rpm.set_ylabel("speed (rpm)")
-    ax_rpm.set_title(title)
-    ax_rpm.legend(loc="lower right")
-    ax_rpm.grid(True, alpha=0.3)
-    ax_duty.plot(run.t_s, run.duty * 100, color="tab:red")
-    ax_duty.set_ylabel("duty (%)")
-    ax_duty.set_xlabel("time (s)")
-    ax_duty.grid(True, alpha=0.3)
-    fig.tight_layout()
-    fmt = path.rsplit(".", 1)[-1].lower() if "." in path else "png"
-    try:
-        with atomic_open(path, "wb") as f:
-            fig.savefig(f, format=fmt)
-    except (OSError, ValueError) as exc:
-        raise HostError(f"cannot write plot {path}: {exc}") from exc
-    finally:
-        plt.close(fig)
 
 
 def _print_table(port: str, figures: dict) -> None:
@@ -141,7 +33,7 @@ def _print_table(port: str, figures: dict) -> None:
     click.echo(f"step on {port}: {r0:g} -> {r1:g} rpm {start}, measured over "
                f"{figures['horizon_s']:.2f} s after the step (e = setpoint - rpm, "
                f"r = the step {r1 - r0:g} rpm)")
-    for key, (label, unit) in FIGURES.items():
+    for key, (label, unit) in experiments.FIGURES.items():
         value = figures[key]
         text = "not reached" if math.isinf(value) else f"{value:.4g}"
         click.echo(f"  {label:40s} {text:>12s} {unit}")
@@ -158,16 +50,19 @@ def _print_table(port: str, figures: dict) -> None:
 @click.option("--seconds", type=click.FloatRange(0, 600, min_open=True), default=8.0,
               show_default=True, help="Board time recorded after the step.")
 @click.option("--settle-s", type=click.FloatRange(0.05, 60), default=None,
-              help=f"How long the motor must stand still (default {STANDSTILL_WINDOW_S:g} s), or "
+              help="How long the motor must stand still (default "
+                   f"{experiments.STANDSTILL_WINDOW_S:g} s), or "
                    "hold --from-rpm without drifting (default: --seconds, 1 to "
-                   f"{STEADY_WINDOW_MAX_S:g} s), before the step.")
+                   f"{experiments.STEADY_WINDOW_MAX_S:g} s), before the step.")
 @click.option("--steady-rpm", type=float, default=None,
               help="With --from-rpm: how close the mean speed must hold it, and how little it "
-                   f"may drift, before the step (default {STEADY_OF_STEP:.1%} of the step; "
+                   "may drift, before the step (default "
+                   f"{experiments.STEADY_OF_STEP:.1%} of the step; "
                    "widened to the speed's own noise).")
 @click.option("--settle-timeout-s", type=float, default=None,
-              help=f"Give up waiting after this long (default {STANDSTILL_TIMEOUT_S:g} s for "
-                   f"standstill, {STEADY_TIMEOUT_S:g} s at --from-rpm).")
+              help="Give up waiting after this long (default "
+                   f"{experiments.STANDSTILL_TIMEOUT_S:g} s for "
+                   f"standstill, {experiments.STEADY_TIMEOUT_S:g} s at --from-rpm).")
 @click.option("-o", "--output", default="step.csv", show_default=True, help="Run log to write.")
 @click.option("--plot", "plot_path", default=None, help="Also draw the response (png, svg, pdf).")
 @click.option("--json", "as_json", is_flag=True, help="Print the figures as JSON on stdout.")
@@ -183,12 +78,13 @@ def command(port: str, rpm: float, from_rpm: float, seconds: float, settle_s: fl
     """
     from_rpm = round(from_rpm * RPM_ONE) / RPM_ONE  # the setpoint the board holds
     if steady_rpm is None:
-        steady_rpm = STEADY_OF_STEP * abs(rpm - from_rpm)
+        steady_rpm = experiments.STEADY_OF_STEP * abs(rpm - from_rpm)
     elif not (math.isfinite(steady_rpm) and steady_rpm > 0):
         raise HostError(f"--steady-rpm {steady_rpm:g} must be a positive speed (rpm)")
     if settle_s is None:
-        settle_s = (STANDSTILL_WINDOW_S if from_rpm == 0
-                    else min(max(seconds, STANDSTILL_WINDOW_S), STEADY_WINDOW_MAX_S))
+        settle_s = (experiments.STANDSTILL_WINDOW_S if from_rpm == 0
+                    else min(max(seconds, experiments.STANDSTILL_WINDOW_S),
+                             experiments.STEADY_WINDOW_MAX_S))
     if settle_timeout_s is not None and not (math.isfinite(settle_timeout_s)
                                              and 0.1 <= settle_timeout_s <= 3600):
         raise HostError(f"--settle-timeout-s {settle_timeout_s:g} must be 0.1 .. 3600 s")
@@ -201,12 +97,12 @@ def command(port: str, rpm: float, from_rpm: float, seconds: float, settle_s: fl
         motion.check_setpoint(from_rpm, config, "--from-rpm")
         failed: BaseException | None = None
         try:
-            _start(lnk, info, from_rpm, settle_s, steady_rpm, settle_timeout_s)
+            experiments.start_step(lnk, info, from_rpm, settle_s, steady_rpm, settle_timeout_s)
             summary, code = capture.record(
                 lnk, info, output, None, extra_meta={"test": "step", "step_rpm": rpm,
                                                      "step_from_rpm": from_rpm,
                                                      "step_seconds": seconds},
-                watch=StepWatch(lnk, rpm, seconds))
+                watch=experiments.StepWatch(lnk, rpm, seconds))
         except BaseException as exc:
             failed = exc
             raise
@@ -221,9 +117,9 @@ def command(port: str, rpm: float, from_rpm: float, seconds: float, settle_s: fl
     if cut:  # the board cut the duty during the step: the figures would measure the cut
         raise HostError(f"board on {port} latched a fault during the step: "
                         f"{faults.explain(cut, port)} ({output} holds the run)")
-    figures = step_figures(run, rpm, info.rate_hz, from_rpm)
+    figures = experiments.step_figures(run, rpm, info.rate_hz, from_rpm)
     if plot_path:
-        plot(plot_path, run, f"step {from_rpm:g} -> {rpm:g} rpm ({port})")
+        plots.step_run(plot_path, run, f"step {from_rpm:g} -> {rpm:g} rpm ({port})")
     if as_json:
         click.echo(json.dumps({k: (None if isinstance(v, float) and math.isinf(v) else v)
                                for k, v in figures.items()}))
@@ -244,18 +140,3 @@ def _to_rest(lnk: linkmod.Link, failed: BaseException | None) -> None:
         raise HostError(rest)
     first = str(failed) if isinstance(failed, HostError) else type(failed).__name__
     raise HostError(f"{first}; and then {rest}") from failed
-
-
-def _start(lnk: linkmod.Link, info: linkmod.BoardInfo, from_rpm: float, settle_s: float,
-           steady_rpm: float, timeout_s: float | None) -> None:
-    """Standstill, or the loop steady at ``from_rpm``: inside the band, the mean within
-    ``steady_rpm`` of it and not drifting."""
-    settle.set_setpoint(lnk, from_rpm)
-    if from_rpm == 0:
-        settle.wait_steady(lnk, info, "the motor did not come to a standstill", settle_s,
-                           STANDSTILL_BAND_RPM, timeout_s or STANDSTILL_TIMEOUT_S, near_rpm=0)
-        return
-    band = max(STEADY_BAND_RPM, 0.01 * from_rpm)
-    settle.wait_steady(lnk, info, f"the speed did not settle at {from_rpm:g} rpm", settle_s,
-                       band, timeout_s or STEADY_TIMEOUT_S, near_rpm=from_rpm,
-                       near_tol_rpm=steady_rpm, drift_rpm=steady_rpm)

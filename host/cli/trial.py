@@ -34,10 +34,9 @@ from firmware.trial import (
     TRIAL_RUNNING,
 )
 from host import faults
-from host.board import capture, motion, settle
+from host.board import capture, experiments, motion, settle
 from host.board import link as linkmod
 from host.cli.push import choose
-from host.cli.step import StepWatch, step_figures
 from host.errors import HostError
 from host.files import gainsfile
 from host.files.runlog import read_run
@@ -63,14 +62,14 @@ def predict(model_path: str, gains: gainsfile.Gains, q23: tuple[int, int, int],
             from_rpm: float, to_rpm: float, horizon_s: float) -> tuple[dict, dict]:
     """(margins, step figures) of these q23 gains on the model, on the board's loop."""
     from host.cli.tune import load_model
-    from host.tuning import closedloop, discrete, engine
+    from host.tuning import discrete, engine, loopconfig
 
     model = load_model(model_path)
-    config = closedloop.LoopConfig(
+    config = loopconfig.LoopConfig(
         rate_hz=gains.rate_hz, d_filter_hz=gains.d_filter_hz,
-        duty_max_pct=gains.duty_max_pct or closedloop.LoopConfig.duty_max_pct,
+        duty_max_pct=gains.duty_max_pct or loopconfig.LoopConfig.duty_max_pct,
         duty_slew_pct_per_s=gains.duty_slew_pct_per_s
-        or closedloop.LoopConfig.duty_slew_pct_per_s)
+        or loopconfig.LoopConfig.duty_slew_pct_per_s)
     try:
         plant = discrete.discretise(model.num, model.den, gains.rate_hz)
         problem = engine.Problem(plant, config, to_rpm, horizon_s, from_rpm=from_rpm)
@@ -196,19 +195,12 @@ def _gains_text(gains: gainsfile.Gains) -> str:
 def _hold(lnk, info, r0, step_rpm, seconds, timeout_s) -> float:
     """Hold r0 until steady as `host step --from-rpm` waits (the step is measured from a
     steady state, as predicted); the supervisor's noise band (rpm) from that window's spread."""
-    from host.cli.step import (
-        STANDSTILL_WINDOW_S,
-        STEADY_BAND_RPM,
-        STEADY_OF_STEP,
-        STEADY_WINDOW_MAX_S,
-    )
-
     settle.set_setpoint(lnk, r0)
-    tol = STEADY_OF_STEP * abs(step_rpm)
-    steady = settle.wait_steady(lnk, info, f"the speed did not settle at {r0:g} rpm",
-                                min(max(seconds, STANDSTILL_WINDOW_S), STEADY_WINDOW_MAX_S),
-                                max(STEADY_BAND_RPM, 0.01 * r0), timeout_s, near_rpm=r0,
-                                near_tol_rpm=tol, drift_rpm=tol)
+    tol = experiments.STEADY_OF_STEP * abs(step_rpm)
+    window_s = min(max(seconds, experiments.STANDSTILL_WINDOW_S), experiments.STEADY_WINDOW_MAX_S)
+    band_rpm = max(experiments.STEADY_BAND_RPM, 0.01 * r0)
+    steady = settle.wait_steady(lnk, info, f"the speed did not settle at {r0:g} rpm", window_s,
+                                band_rpm, timeout_s, near_rpm=r0, near_tol_rpm=tol, drift_rpm=tol)
     rpms = np.array([row[1] for row in steady.rows])
     return max(BAND_MIN_RPM, BAND_NOISE * float(rpms.std()))
 
@@ -234,14 +226,15 @@ def _run(lnk, info, q23, r0, r1, seconds, band_rpm, output, predicted, settle_s)
                                    extra_meta={"test": "trial", "step_rpm": r1,
                                                "step_from_rpm": r0, "step_seconds": seconds,
                                                "trial_gains_q23": " ".join(map(str, q23))},
-                                   watch=StepWatch(lnk, r1, seconds), expected_s=seconds)
+                                   watch=experiments.StepWatch(lnk, r1, seconds),
+                                   expected_s=seconds)
     if code:
         raise click.exceptions.Exit(code)  # Ctrl-C: the board reverts when its window ends
     capture.ended_early(summary, (capture.COMPLETED,))
     reverted = _reverted(lnk, result)
     if reverted is not None:
         return reverted
-    measured = step_figures(read_run(output), r1, info.rate_hz, r0)
+    measured = experiments.step_figures(read_run(output), r1, info.rate_hz, r0)
     result.update(measured={k: measured[k] for k in ("rise_time_s", "settling_time_s",
                                                      "overshoot_percent", "itae", "iae")},
                   predicted=None if predicted is None else
@@ -270,11 +263,9 @@ def _reverted(lnk, result: dict) -> dict | None:
 
 
 def capture_margin_s() -> float:
-    """The capture records this long before the step (cmd_step's PRE_STEP_S) and the link's
+    """The capture records this long before the step (`experiments.PRE_STEP_S`) and the link's
     round trips take a little: the window counts from the trial's start."""
-    from host.cli.step import PRE_STEP_S
-
-    return PRE_STEP_S + 1.0
+    return experiments.PRE_STEP_S + 1.0
 
 
 def _fault_text(st: dict, port: str) -> str:

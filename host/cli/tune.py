@@ -14,7 +14,6 @@ import dataclasses
 import hashlib
 import json
 import math
-from dataclasses import dataclass
 from pathlib import Path
 from typing import NamedTuple
 
@@ -25,26 +24,10 @@ from firmware.app import Config as FirmwareConfig
 from firmware.fixedpoint import DUTY_ONE, GAIN_Q
 from host.errors import HostError
 from host.files import gainsfile
-from host.tuning import closedloop, discrete, engine, firefly, rules, zn
-
-_BASELINES = ("simc-pi", "simc-pid", "amigo-pi", "amigo-pid")
-_RIDE_STEP = 0.05  # the ride's small step: 5 % of the operating point's speed
+from host.tuning import choice, engine, firefly, loopconfig, plant, zn
 
 
-@dataclass(frozen=True)
-class Model:
-    """What tuning needs from model.json: the continuous plant, its operating point's speed
-    (rpm; 0 when not known), its dead time (s) and the file's hash."""
-
-    num: np.ndarray
-    den: np.ndarray
-    sha256: str
-    operating_point_rpm: float = 0.0
-    dead_time_s: float = 0.0
-    gate_refusal: str | None = None  #: why identify's fit gate failed (None: it passed)
-
-
-def load_model(path: str) -> Model:
+def load_model(path: str) -> plant.Model:
     """Read model.json through `host.files.modelfile` (its one parser: it checks ``dead_time_s``,
     0 in files that do not hold it) and hash the file."""
     from host.files import modelfile
@@ -53,12 +36,12 @@ def load_model(path: str) -> Model:
     p = Path(path)
     raw = read_bytes(p, "model file", JSON_MAX_BYTES)
     model = modelfile.read_model(p)
-    return Model(np.asarray(model.num, float), np.asarray(model.den, float),
+    return plant.Model(np.asarray(model.num, float), np.asarray(model.den, float),
                  hashlib.sha256(raw).hexdigest(), float(model.operating_point_rpm),
                  float(model.dead_time_s), modelfile.gate_refusal(model, path))
 
 
-def _check_gate(model: Model, force: bool) -> None:
+def _check_gate(model: plant.Model, force: bool) -> None:
     """Refuse a model that failed `host identify`'s fit gate unless ``force`` (then warn)."""
     if model.gate_refusal and not force:
         raise HostError(f"{model.gate_refusal}; --force tunes it anyway")
@@ -162,16 +145,16 @@ def command(model_path, method, objective, setpoint_rpm, from_rpm, horizon_s, ma
     if delay_samples < 0:
         raise HostError("--delay must be >= 0 (delay_samples)")
     plant_delay = int(round(model.dead_time_s * rate_hz))
-    config = closedloop.LoopConfig(rate_hz=rate_hz, d_filter_hz=d_filter_hz,
+    config = loopconfig.LoopConfig(rate_hz=rate_hz, d_filter_hz=d_filter_hz,
                                    delay_samples=delay_samples,
                                    duty_max_pct=duty_max_pct,
                                    duty_slew_pct_per_s=duty_slew_pct_per_s)
-    ride = _ride(model, hill_duty, noise_rpm, pole_pairs, hall_avg, edge_jitter_us, from_rpm)
-    problem = _problem(model, objective, setpoint_rpm, horizon_s, config, max_overshoot,
+    ride = plant.ride(model, hill_duty, noise_rpm, pole_pairs, hall_avg, edge_jitter_us, from_rpm)
+    problem = plant.problem(model, objective, setpoint_rpm, horizon_s, config, max_overshoot,
                        from_rpm, max_ms, ride, plant_delay)
     problem, results, ff_runs, widened = _run_methods(problem, model, method, bounds, seed,
                                                       runs, relay, quiet=as_json)
-    best = _choose(problem, results)
+    best = choice.choose(problem, results)
     if best is not None:
         gains = _gains_doc(problem, results, best, model.sha256, ff_runs, widened, plant_delay)
         if out_path:
@@ -179,7 +162,9 @@ def command(model_path, method, objective, setpoint_rpm, from_rpm, horizon_s, ma
         if as_json:
             click.echo(json.dumps(gains.to_json(), indent=2))
     if plot_path:
-        _plot(plot_path, problem, results)
+        from host import plots
+
+        plots.tune_responses(plot_path, problem, results)
     if not as_json:
         _print_report(problem, results, best, model, ff_runs, widened, plant_delay)
     if best is None:
@@ -194,93 +179,11 @@ def _limits_text(problem: engine.Problem) -> str:
             f"{problem.horizon_s:g} s")
 
 
-def _ride(model: Model, hill_duty, noise_rpm, pole_pairs, hall_avg, edge_jitter_us,
-          from_rpm) -> engine.Ride:
-    """The hill and the measurement's noise (the hall estimator's at the operating point)."""
-    if not (math.isfinite(hill_duty) and -0.5 <= hill_duty <= 0.5 and hill_duty != 0):
-        raise HostError(f"--hill {hill_duty:g}: want a duty step, -0.5..0.5 and not 0")
-    if noise_rpm is not None:
-        if not (math.isfinite(noise_rpm) and 0 <= noise_rpm <= 100):
-            raise HostError(f"--noise-rpm {noise_rpm:g} must be 0..100 rpm")
-        return engine.Ride(hill_duty=hill_duty, noise_rpm=noise_rpm)
-    rpm = _operating_rpm(model) if from_rpm in (None, 0) else from_rpm
-    if not (1 <= pole_pairs <= 100 and 1 <= hall_avg <= 48 and math.isfinite(edge_jitter_us)
-            and 0 <= edge_jitter_us <= 10_000):
-        raise HostError("--pole-pairs must be 1..100, --hall-avg 1..48, --edge-jitter-us "
-                        "0..10000")
-    noise = engine.hall_noise_rpm(max(rpm, 1.0), pole_pairs, hall_avg, edge_jitter_us)
-    return engine.Ride(hill_duty=hill_duty, noise_rpm=noise)
-
-
-def _operating_rpm(model: Model) -> float:
-    """The model's operating point, else half the speed at full duty."""
-    if model.operating_point_rpm > 0:
-        return model.operating_point_rpm
-    return 0.5 * _dc_rpm(model)
-
-
-def _dc_rpm(model: Model) -> float:
-    return float(np.polyval(model.num, 0.0) / np.polyval(model.den, 0.0))
-
-
-def _problem(model: Model, objective, setpoint_rpm, horizon_s, config, max_overshoot,
-             from_rpm=None, max_ms=1.7, ride: engine.Ride | None = None,
-             plant_delay: int = 0) -> engine.Problem:
-    """The tuning problem; the plant behind ``plant_delay`` periods of its own dead time."""
-    if not (0 < config.duty_max_pct <= 100 and config.duty_slew_pct_per_s > 0):
-        raise HostError("--duty-max-pct must be 1..100 and --duty-slew-pct-per-s > 0")
-    try:
-        config.firmware_pid()
-        config.firmware_output()
-        plant = discrete.with_input_delay(
-            discrete.discretise(model.num, model.den, config.rate_hz), plant_delay)
-    except ValueError as exc:
-        raise HostError(f"cannot tune: {exc}") from exc
-    if not (math.isfinite(horizon_s) and 0 < horizon_s <= 600):
-        raise HostError("--horizon must be > 0 and at most 600 s")
-    if not (math.isfinite(max_ms) and max_ms > 1):
-        raise HostError(f"--max-ms {max_ms:g} must be > 1")
-    if from_rpm is None:
-        from_rpm = _operating_rpm(model) if objective == "ride" else 0.0
-    if setpoint_rpm is None:
-        setpoint_rpm = (from_rpm * (1 + _RIDE_STEP) if objective == "ride" and from_rpm > 0
-                        else 0.5 * _dc_rpm(model))
-    if not (math.isfinite(setpoint_rpm) and 0 < setpoint_rpm < 2000):
-        raise HostError(f"setpoint {setpoint_rpm:g} rpm is outside 0 < rpm < 2000 "
-                        "(give --setpoint)")
-    if not (math.isfinite(from_rpm) and 0 <= from_rpm < 2000 and from_rpm != setpoint_rpm):
-        raise HostError(f"--from-rpm {from_rpm:g} must be 0 <= rpm < 2000 and differ from the "
-                        f"setpoint {setpoint_rpm:g} rpm")
-    problem = engine.Problem(plant, config, setpoint_rpm, horizon_s, objective,
-                             engine.Constraints(max_overshoot_percent=max_overshoot), from_rpm,
-                             engine.Limits(max_ms=max_ms), ride or engine.Ride())
-    try:
-        problem.start()
-        if objective == "ride":
-            hold = problem.from_rpm or problem.setpoint_rpm
-            start = closedloop.operating_point(plant, config, hold)  # the hill's start
-            need = start.duty_q27 / DUTY_ONE - problem.ride.hill_duty
-            if not 0 <= need <= config.out_max_q27 / DUTY_ONE:
-                raise ValueError(f"holding {hold:g} rpm on the hill needs duty {need:.3f}, "
-                                 "outside the loop's limits")
-    except ValueError as exc:
-        raise HostError(f"--from-rpm {from_rpm:g}: {exc}") from exc
-    return problem
-
-
 class FireflyRuns(NamedTuple):
     """The firefly's runs: cost per seed, and the seed whose gains were kept (lowest cost)."""
 
     costs: dict[int, float]
     kept_seed: int
-
-
-def _baseline_gains(problem: engine.Problem, model: Model) -> dict[str, list[float]]:
-    """SIMC and AMIGO from the model, with the loop's and the plant's dead time."""
-    rate = problem.config.rate_hz
-    theta = (round(model.dead_time_s * rate) / rate
-             + rules.loop_dead_time_s(problem.config.delay_samples, rate))
-    return {g.rule: [g.kp, g.ki, g.kd] for g in rules.baselines(model.num, model.den, theta)}
 
 
 def _run_methods(problem, model, method, bounds, seed, runs, relay, quiet):
@@ -297,11 +200,11 @@ def _run_methods(problem, model, method, bounds, seed, runs, relay, quiet):
             z = zn.tune(relay, "pid")
             sets["relay-zn"] = [z.kp, z.ki, z.kd]
         if method in ("rules", "all") or (method == "firefly" and problem.objective == "ride"):
-            sets.update(_baseline_gains(problem, model))
+            sets.update(choice.baseline_gains(problem, model))
         results = {k: engine.evaluate(problem, [g], record=True, full=True)
                    for k, g in sets.items()}
         if problem.objective == "ride":
-            problem = _with_reference(problem, results)
+            problem = choice.with_reference(problem, results)
             results = {k: engine.evaluate(problem, v.gains, record=True, full=True)
                        for k, v in results.items()}  # the same figures, costs with reference
         if method in ("firefly", "all"):
@@ -321,53 +224,8 @@ def _run_methods(problem, model, method, bounds, seed, runs, relay, quiet):
     except ValueError as exc:
         raise HostError(f"cannot tune: {exc}") from exc
     if method == "firefly" and problem.objective == "ride":
-        results = {k: v for k, v in results.items() if k == "firefly" or k in _BASELINES}
+        results = {k: v for k, v in results.items() if k == "firefly" or k in choice.BASELINES}
     return problem, results, ff_runs, widened
-
-
-def _with_reference(problem: engine.Problem, results: dict) -> engine.Problem:
-    """The ride problem with its reference: the best step ITAE and the best hill IAE among the
-    SIMC and AMIGO sets that meet the hard limits (each may come from another set)."""
-    ok = [results[k] for k in _BASELINES if k in results and results[k].feasible[0]]
-    if not ok:
-        return problem
-    ref = (min(float(e.metrics.itae[0]) for e in ok),
-           min(float(e.hill.iae_rpm_s[0]) for e in ok))
-    return dataclasses.replace(problem, ride=dataclasses.replace(problem.ride, reference=ref))
-
-
-def _choose(problem, results) -> str | None:
-    """The lowest cost among the sets that meet every hard limit and, for the ride, that no
-    qualifying SIMC/AMIGO set beats on both the step and the hill; None if none does."""
-    ok = [k for k, ev in results.items() if ev.feasible[0] and math.isfinite(ev.cost[0])]
-    if problem.objective == "ride":
-        ok = [k for k in ok if not _dominated_by(problem, results, k)]
-    return min(ok, key=lambda k: results[k].cost[0]) if ok else None
-
-
-def _figures(ev: engine.Evaluation) -> tuple[float, float]:
-    return float(ev.metrics.itae[0]), float(ev.hill.iae_rpm_s[0])
-
-
-def _dominated_by(problem, results, name) -> list[str]:
-    """The qualifying SIMC/AMIGO sets at least as good as ``name`` on both the step ITAE and
-    the hill IAE and better on one."""
-    mine = _figures(results[name])
-    out = []
-    for k in _BASELINES:
-        if k == name or k not in results or not results[k].feasible[0]:
-            continue
-        theirs = _figures(results[k])
-        if all(t <= m for t, m in zip(theirs, mine, strict=True)) and theirs != mine:
-            out.append(k)
-    return out
-
-
-def _beats_rules(results, name) -> list[str]:
-    """The qualifying SIMC/AMIGO sets that ``name`` is not at least as good as on both."""
-    mine = _figures(results[name])
-    return [k for k in _BASELINES if k != name and k in results and results[k].feasible[0]
-            and not all(m <= t for m, t in zip(mine, _figures(results[k]), strict=True))]
 
 
 class _Null:
@@ -400,7 +258,7 @@ def _gains_doc(problem, results, best, sha, ff_runs: FireflyRuns | None, widened
         if problem.ride.reference is not None:
             objective.update(reference_itae=problem.ride.reference[0],
                              reference_hill_iae_rpm_s=problem.ride.reference[1],
-                             behind_rules=_beats_rules(results, best))
+                             behind_rules=choice.beats_rules(results, best))
     if ff_runs:  # which firefly run the gains are, so that `host tune --seed` repeats it
         objective.update(firefly_seed=ff_runs.kept_seed, firefly_runs=len(ff_runs.costs),
                          widened_bounds=list(widened))
@@ -472,7 +330,7 @@ def _print_report(problem, results, best, model, ff_runs: FireflyRuns | None, wi
         click.echo(f"reference: the best qualifying SIMC/AMIGO step ITAE {ride.reference[0]:.4g}"
                    f" and hill IAE {ride.reference[1]:.4g} rpm s; the search must match both")
         if best is not None:
-            behind = _beats_rules(results, best)
+            behind = choice.beats_rules(results, best)
             click.echo(f"{best} is at least as good as every qualifying SIMC/AMIGO set on both "
                        "the step and the hill" if not behind else
                        f"{best} is not at least as good as {', '.join(behind)} on both the step "
@@ -498,31 +356,3 @@ def _step_text(problem) -> str:
             f"figures of the change, r = {r1 - r0:g} rpm")
 
 
-def _plot(path, problem, results) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (ax_rpm, ax_hill, ax_duty) = plt.subplots(3, 1, sharex=True, figsize=(8, 8))
-    for name, ev in results.items():
-        ax_rpm.plot(ev.run.t_s, ev.run.rpm[:, 0], label=name)
-        ax_duty.plot(ev.run.t_s, ev.run.duty_q27[:, 0] / 2**27, label=name)
-        if ev.hill_run is not None:
-            ax_hill.plot(ev.hill_run.t_s, ev.hill_run.rpm[:, 0], label=name)
-    ax_rpm.axhline(problem.setpoint_rpm, color="k", lw=0.5)
-    ax_rpm.set_ylabel("step: rpm")
-    ax_hill.set_ylabel(f"hill {problem.ride.hill_duty:+g}: rpm")
-    ax_duty.set_ylabel("step: duty")
-    ax_duty.set_xlabel("t (s)")
-    ax_rpm.legend(fontsize="small")
-    from host.files.atomic import atomic_open
-
-    fmt = Path(path).suffix.lstrip(".").lower() or "png"
-    try:
-        with atomic_open(path, "wb") as f:  # a full disk leaves no half a plot
-            fig.savefig(f, format=fmt, dpi=100)
-    except ValueError as exc:  # a format matplotlib does not know
-        raise HostError(f"cannot write plot {path}: {exc}") from exc
-    finally:
-        plt.close(fig)

@@ -32,6 +32,7 @@ import numpy as np
 from host.errors import HostError
 from host.files.atomic import atomic_write_text
 from host.files.readfile import JSON_MAX_BYTES, loads_json, read_bytes
+from host.transfer import PolesZeros
 
 FORMAT = "ebike-tune-model"
 VERSION = 2
@@ -45,22 +46,6 @@ DEAD_TIME_MAX_S = 10.0
 COEFF_ABS_MAX = 1e30  # each coefficient of num and den
 ROOT_ABS_MAX = 1e8  # each pole and zero, rad/s
 FIT_MAX_PERCENT = 100.0
-
-
-class PolesZeros:
-    """Poles and zeros (rad/s) of a transfer function held as ``num`` and ``den``,
-    coefficients of s, highest power first."""
-
-    num: tuple[float, ...] | np.ndarray
-    den: tuple[float, ...] | np.ndarray
-
-    @property
-    def poles(self) -> np.ndarray:
-        return np.roots(self.den)
-
-    @property
-    def zeros(self) -> np.ndarray:
-        return np.roots(self.num) if len(self.num) > 1 else np.array([], complex)
 
 
 @dataclass(frozen=True)

@@ -12,10 +12,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from host.errors import HostError
-from host.files.modelfile import PolesZeros
 from host.identify import tall
 from host.identify.output_error import Refined, Structure, covariance, design, refine, regressors
 from host.identify.srivc import srivc
+from host.transfer import PolesZeros
 
 MAX_POLES = 6
 

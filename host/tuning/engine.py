@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from firmware.fixedpoint import DUTY_ONE, GAIN_Q, KD_MAX, KI_MAX, KP_MAX, RPM_MAX_Q4
-from host.tuning import closedloop, discrete, firefly, zn
+from host.tuning import closedloop, discrete, firefly, loopconfig, metrics, operating, zn
 
 _GAIN_MAX = np.array([KP_MAX, KI_MAX, KD_MAX], float)
 _Q23 = float(1 << GAIN_Q)
@@ -100,7 +100,7 @@ class Problem:
     """A tuning problem: plant, loop, step, objective and constraints.
 
     The step goes from ``from_rpm`` to ``setpoint_rpm``: from rest (0) or from the loop held
-    steady at ``from_rpm`` (`closedloop.operating_point`); the figures are of the change.
+    steady at ``from_rpm`` (`operating.operating_point`); the figures are of the change.
     ``limits`` are the hard limits, in the cost as a steep penalty and in
     `Evaluation.feasible` (None: the paper's problem, no hard limits, every stable set
     feasible); ``ride`` the ride objective's scenario (its noise and hill are also what
@@ -108,7 +108,7 @@ class Problem:
     """
 
     plant: discrete.DiscretePlant
-    config: closedloop.LoopConfig
+    config: loopconfig.LoopConfig
     setpoint_rpm: float
     horizon_s: float = 10.0
     objective: str = "itae"
@@ -120,13 +120,13 @@ class Problem:
     def setpoint_q4(self) -> np.ndarray:
         return closedloop.step_setpoint_q4(self.setpoint_rpm, self.horizon_s, self.config)
 
-    def start(self) -> closedloop.OperatingPoint:
+    def start(self) -> operating.OperatingPoint:
         """The steady state the step starts in (ValueError if the loop cannot hold it)."""
-        return closedloop.operating_point(self.plant, self.config, self.from_rpm)
+        return operating.operating_point(self.plant, self.config, self.from_rpm)
 
 
 OBJECTIVES = {"ride": "step itae + hill weight x hill iae / (K |hill|) + noise weight x duty "
-                      "noise std (s^2)", **closedloop.OBJECTIVES}
+                      "noise std (s^2)", **metrics.OBJECTIVES}
 
 
 @dataclass(frozen=True)
@@ -151,14 +151,14 @@ class Evaluation:
     """
 
     gains: np.ndarray
-    metrics: closedloop.StepMetrics
+    metrics: metrics.StepMetrics
     margins: discrete.Margins
     cost: np.ndarray
-    run: closedloop.LoopRun = field(repr=False)
+    run: metrics.LoopRun = field(repr=False)
     hill: HillMetrics | None = None
     duty_noise: np.ndarray | None = None
     feasible: np.ndarray | None = None
-    hill_run: closedloop.LoopRun | None = field(default=None, repr=False)
+    hill_run: metrics.LoopRun | None = field(default=None, repr=False)
 
     def row(self, j: int) -> dict:
         """Candidate ``j``'s figures as floats: step metrics, margins, Ms, hill and noise."""
@@ -190,7 +190,7 @@ def evaluate(problem: Problem, gains: np.ndarray, record: bool = False,
     and the duty noise to a paper objective's figures (the ride objective always has them).
     """
     q = quantise(np.atleast_2d(gains))
-    sg = closedloop.swarm_gains(q[:, 0], q[:, 1], q[:, 2], problem.config)
+    sg = loopconfig.swarm_gains(q[:, 0], q[:, 1], q[:, 2], problem.config)
     start = problem.start()
     run = closedloop.simulate(problem.plant, sg, problem.setpoint_q4(), problem.config,
                               step_rpm=problem.setpoint_rpm, record=record, start=start)
@@ -211,7 +211,7 @@ def evaluate(problem: Problem, gains: np.ndarray, record: bool = False,
         noise = np.full_like(gain, np.inf)
         np.multiply(problem.ride.noise_rpm, gain, out=noise, where=np.isfinite(gain))
     if ride:
-        drop = closedloop.dc_gain(problem.plant) * abs(problem.ride.hill_duty)
+        drop = operating.dc_gain(problem.plant) * abs(problem.ride.hill_duty)
         base = (m.itae + problem.ride.hill_weight * hill.iae_rpm_s / drop
                 + problem.ride.noise_weight * noise)
         cost = base * _penalty(m, mg, problem) * _reference_penalty(m, hill, problem)
@@ -223,12 +223,12 @@ def evaluate(problem: Problem, gains: np.ndarray, record: bool = False,
                       mg.stable & (misses == 0), hill_run if record else None)
 
 
-def _hill(problem: Problem, sg: closedloop.SwarmGains,
-          start: closedloop.OperatingPoint) -> tuple[HillMetrics, closedloop.LoopRun]:
+def _hill(problem: Problem, sg: loopconfig.SwarmGains,
+          start: operating.OperatingPoint) -> tuple[HillMetrics, metrics.LoopRun]:
     """The hill from the operating point ``start`` (the step's start; rest has no hill to
     hold, so a step from rest takes its hill at the setpoint's operating point)."""
     if start.rpm == 0:
-        start = closedloop.operating_point(problem.plant, problem.config, problem.setpoint_rpm)
+        start = operating.operating_point(problem.plant, problem.config, problem.setpoint_rpm)
     if not 0 <= start.duty_q27 / DUTY_ONE - problem.ride.hill_duty <= (
             problem.config.out_max_q27 / DUTY_ONE):
         raise ValueError(f"holding {start.rpm:g} rpm on the hill needs more than the duty "
@@ -239,14 +239,14 @@ def _hill(problem: Problem, sg: closedloop.SwarmGains,
     measured = np.rint(np.clip(run.rpm * 16.0, -RPM_MAX_Q4, RPM_MAX_Q4)) / 16.0
     dev = np.abs(measured - start.rpm_q4 / 16.0)
     dt = problem.config.dt_s
-    band = HILL_RECOVERY_BAND * closedloop.dc_gain(problem.plant) * abs(problem.ride.hill_duty)
+    band = HILL_RECOVERY_BAND * operating.dc_gain(problem.plant) * abs(problem.ride.hill_duty)
     outside = dev > band
     last = np.where(outside.any(axis=0), steps - 1 - np.argmax(outside[::-1], axis=0), -1)
     recovery = np.where(last >= steps - 1, np.inf, (last + 1) * dt)
     return HillMetrics(dev.sum(axis=0) * dt, dev.max(axis=0), recovery), run
 
 
-def _hard_misses(m: closedloop.StepMetrics, mg: discrete.Margins,
+def _hard_misses(m: metrics.StepMetrics, mg: discrete.Margins,
                  problem: Problem) -> np.ndarray:
     """Each candidate's relative violation of the hard limits (0 where all hold)."""
     lim = problem.limits
@@ -262,7 +262,7 @@ def _hard_misses(m: closedloop.StepMetrics, mg: discrete.Margins,
     return miss + np.where(np.isfinite(m.settling_time_s), 0.0, 1.0)
 
 
-def _reference_penalty(m: closedloop.StepMetrics, hill: HillMetrics,
+def _reference_penalty(m: metrics.StepMetrics, hill: HillMetrics,
                        problem: Problem) -> np.ndarray:
     """A search's penalty for being worse than the reference on the step or the hill."""
     ref = problem.ride.reference
@@ -274,7 +274,7 @@ def _reference_penalty(m: closedloop.StepMetrics, hill: HillMetrics,
     return np.where(worse > 0, 2.0 + _HARD_WEIGHT * worse, 1.0)
 
 
-def _penalty(m: closedloop.StepMetrics, mg: discrete.Margins, problem: Problem) -> np.ndarray:
+def _penalty(m: metrics.StepMetrics, mg: discrete.Margins, problem: Problem) -> np.ndarray:
     c = problem.constraints
     over = np.maximum(0.0, m.overshoot_percent - c.max_overshoot_percent) / 100.0
     over += np.maximum(0.0, c.min_gain_margin_db - mg.gain_margin_db) / c.min_gain_margin_db

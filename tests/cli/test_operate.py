@@ -16,7 +16,7 @@ import pytest
 
 from host import faults
 from host.board import ports
-from host.cli.monitor import _line
+from host.cli.monitor import format_line
 from tests.hosttools import host, one_line_error, run
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
@@ -157,7 +157,7 @@ def test_one_fault_table_names_basic_and_extended_masks(mask, basic, words):
 
 def test_monitor_line_fits_80_columns_with_the_hall_state():
     row = (0, 449.94, -449.9, 0.95, 0xFF, None)
-    text = _line(row, False, "011 forward", 12345, 678, 200.0)
+    text = format_line(row, False, "011 forward", 12345, 678, 200.0)
     assert len(text) < 80 and "hall 011 forward" in text
 
 

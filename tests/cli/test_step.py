@@ -56,7 +56,7 @@ def test_step_table_through_the_real_cli(tmp_path):
 
 
 def test_no_standstill_is_an_error_and_rests_the_motor(tmp_path, monkeypatch):
-    monkeypatch.setattr("host.cli.step.STANDSTILL_TIMEOUT_S", 0.5)
+    monkeypatch.setattr("host.board.experiments.STANDSTILL_TIMEOUT_S", 0.5)
     out = tmp_path / "step.csv"
     out.write_text("precious\n")
     with Peer(rate_hz=RATE_HZ, coast=True) as peer:  # downhill: the wheel never stops
@@ -119,7 +119,7 @@ def test_step_from_an_operating_point_measures_the_change(tmp_path):
 
 
 def test_no_steady_speed_at_the_start_is_an_error(tmp_path, monkeypatch):
-    monkeypatch.setattr("host.cli.step.STEADY_TIMEOUT_S", 0.5)
+    monkeypatch.setattr("host.board.experiments.STEADY_TIMEOUT_S", 0.5)
     with Peer(rate_hz=RATE_HZ, coast=True) as peer:  # the wheel stays where it is: at rest
         r = run("step", peer.path, "--from-rpm", "100", "--rpm", "120", "-o",
                 str(tmp_path / "s.csv"))
@@ -132,7 +132,7 @@ def test_no_steady_speed_at_the_start_is_an_error(tmp_path, monkeypatch):
 def test_from_rpm_waits_for_the_mean_at_r0_and_says_why_it_gave_up(tmp_path, monkeypatch):
     # The peer holds R0 19/16 rpm short: inside the band, but not steady at R0 to the default
     # 0.1 % of the step (0.1 rpm of 100): the wait ends in one line naming what it missed.
-    monkeypatch.setattr("host.cli.step.STEADY_TIMEOUT_S", 1.0)
+    monkeypatch.setattr("host.board.experiments.STEADY_TIMEOUT_S", 1.0)
     out = tmp_path / "step.csv"
     out.write_text("precious\n")
     with Peer(rate_hz=RATE_HZ) as peer:
@@ -192,7 +192,7 @@ class _RestIgnored(Peer):
 
 
 def test_a_failed_step_that_cannot_rest_the_motor_reports_both(tmp_path, monkeypatch):
-    monkeypatch.setattr("host.cli.step.STANDSTILL_TIMEOUT_S", 0.5)
+    monkeypatch.setattr("host.board.experiments.STANDSTILL_TIMEOUT_S", 0.5)
     with _RestIgnored(rate_hz=RATE_HZ, coast=True) as peer:
         peer.rpm_q4 = 50 * 16
         r = run("step", peer.path, "--rpm", "100", "-o", str(tmp_path / "s.csv"))

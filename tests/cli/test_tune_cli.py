@@ -10,8 +10,9 @@ from firmware.fixedpoint import DUTY_ONE
 from host.cli import main
 from host.cli import tune as cmd_tune
 from host.files import gainsfile
+from host.tuning import plant
 
-MOTOR = cmd_tune.Model(np.array([400.0]), np.polymul([0.5, 1.0], [0.05, 1.0]), "0" * 64)
+MOTOR = plant.Model(np.array([400.0]), np.polymul([0.5, 1.0], [0.05, 1.0]), "0" * 64)
 
 
 @pytest.fixture
@@ -102,7 +103,7 @@ def test_missing_model_file(tmp_path, capsys):
 
 def test_improper_model_is_refused(monkeypatch, capsys):
     monkeypatch.setattr(cmd_tune, "load_model",
-                        lambda p: cmd_tune.Model(np.array([1.0, 2.0]), np.array([1.0, 3.0]), "x"))
+                        lambda p: plant.Model(np.array([1.0, 2.0]), np.array([1.0, 3.0]), "x"))
     assert main(["tune", "m.json", "--setpoint", "1"]) == 1
     assert "strictly proper" in capsys.readouterr().err
 
@@ -144,13 +145,12 @@ def test_a_file_from_before_the_duty_limit_was_recorded_still_reads(motor_model,
 
 
 def test_several_firefly_runs_keep_the_lowest_cost_and_record_its_seed(motor_model, capsys):
-    from host.cli.tune import _problem
-    from host.tuning import closedloop, engine, firefly
+    from host.tuning import engine, firefly, loopconfig
 
     assert main(["tune", motor_model, "--method", "firefly", "--objective", "itae", "--setpoint",
                  "200", "--horizon", "3", "--seed", "4", "--runs", "3", "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
-    problem = _problem(MOTOR, "itae", 200.0, 3.0, closedloop.LoopConfig(), 10.0)
+    problem = plant.problem(MOTOR, "itae", 200.0, 3.0, loopconfig.LoopConfig(), 10.0)
     costs = {s: engine.tune_firefly(problem, None, firefly.Settings(), s).cost
              for s in (4, 5, 6)}
     kept = min(costs, key=costs.get)
@@ -228,10 +228,9 @@ def test_the_models_dead_time_delays_the_plant_and_is_recorded(tmp_path, capsys)
 
 
 def test_an_optimum_on_a_bound_widens_it_and_searches_again(monkeypatch):
-    from host.cli.tune import _problem
-    from host.tuning import closedloop, engine, firefly
+    from host.tuning import engine, firefly, loopconfig
 
-    problem = _problem(MOTOR, "ride", None, 3.0, closedloop.LoopConfig(), 10.0)
+    problem = plant.problem(MOTOR, "ride", None, 3.0, loopconfig.LoopConfig(), 10.0)
     narrow = firefly.Bounds.from_ranges([1e-4, 1e-4, 1e-7], [2e-3, 2e-3, 1e-6])
     monkeypatch.setattr(engine, "default_bounds", lambda p: narrow)
     found = engine.search(problem, settings=firefly.Settings(n_fireflies=20, generations=20))
@@ -265,7 +264,7 @@ def test_the_hall_noise_figure_is_the_firmware_estimators():
 
 
 def test_the_ride_never_chooses_a_set_that_a_qualifying_rule_beats_on_both():
-    from host.cli import tune as ct
+    from host.tuning import choice
 
     class Ev:
         def __init__(self, itae, hill, cost, feasible=True):
@@ -277,8 +276,9 @@ def test_the_ride_never_chooses_a_set_that_a_qualifying_rule_beats_on_both():
     results = {"amigo-pi": Ev(0.02, 1.0, 5.0), "simc-pi": Ev(0.01, 2.0, 4.0),
                "firefly": Ev(0.03, 1.5, 1.0), "zn": Ev(0.001, 0.1, 0.5, feasible=False)}
     # firefly is cheapest but amigo-pi is better on both: never chosen; zn misses a limit
-    assert ct._choose(problem, results) == "simc-pi"
-    assert ct._dominated_by(problem, results, "firefly") == ["amigo-pi"]
-    assert ct._beats_rules(results, "simc-pi") == ["amigo-pi"]
+    assert choice.choose(problem, results) == "simc-pi"
+    assert choice.dominated_by(problem, results, "firefly") == ["amigo-pi"]
+    assert choice.beats_rules(results, "simc-pi") == ["amigo-pi"]
     results["firefly"] = Ev(0.01, 0.9, 1.0)
-    assert ct._choose(problem, results) == "firefly" and not ct._beats_rules(results, "firefly")
+    assert choice.choose(problem, results) == "firefly"
+    assert not choice.beats_rules(results, "firefly")

@@ -20,7 +20,7 @@ from hosttools import ROOT, gains, host
 
 from hil_sim import plants
 from host.files import gainsfile
-from host.tuning import closedloop, discrete, engine
+from host.tuning import discrete, engine, loopconfig
 
 SPEED = 4  # simulated seconds per wall second (the host's heartbeat allows ~6)
 # firefly gains tuned by `make demo PLANT=paper` for its 200 -> 210 rpm step (q23)
@@ -31,7 +31,7 @@ R0, R1, SECONDS = 200.0, 210.0, 2.0
 def _predicted() -> dict:
     scale = plants.PAPER_U_FS * plants.PAPER_Y_FS_RPM
     plant = discrete.discretise(np.array(plants.PAPER_NUM) * scale, plants.PAPER_DEN, 200)
-    problem = engine.Problem(plant, closedloop.LoopConfig(), R1, SECONDS, from_rpm=R0)
+    problem = engine.Problem(plant, loopconfig.LoopConfig(), R1, SECONDS, from_rpm=R0)
     q = np.array([[KP_Q23, KI_Q23, KD_Q23]]) / 2**23
     return engine.evaluate(problem, q).metrics.row(0)
 

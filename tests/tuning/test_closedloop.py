@@ -9,8 +9,8 @@ from fakeboard import FakeBoard  # tests/firmware
 from firmware.app import App, Config
 from firmware.fixedpoint import DUTY_ONE, RPM_MAX_Q4
 from host import jit
-from host.tuning import closedloop, discrete
-from host.tuning.closedloop import LoopConfig
+from host.tuning import closedloop, discrete, kernels, loopconfig, metrics, operating
+from host.tuning.loopconfig import LoopConfig
 
 PAPER_NUM = [8.86, 0.9537]
 PAPER_DEN = [1.0, 1.069, 5.199, 0.5215]
@@ -76,7 +76,7 @@ def test_replayed_measurements_give_the_firmwares_duties(config):
     num, den = _random_plant(rng)
     plant = discrete.discretise(num, den, config.rate_hz)
     kp, ki, kd = _random_gains(rng, n)
-    gains = closedloop.swarm_gains(kp, ki, kd, config)
+    gains = loopconfig.swarm_gains(kp, ki, kd, config)
     sp = _random_setpoints(rng, steps, n)
     run = closedloop.simulate(plant, gains, sp, config)
     steps_q27 = np.diff(run.duty_q27, axis=0)
@@ -95,7 +95,7 @@ def test_extreme_measurements_and_negative_values_replay_exactly():
     plant = discrete.discretise([30000.0], [0.05, 1.0], config.rate_hz)
     rng = np.random.default_rng(5)
     kp, ki, kd = _random_gains(rng, 8)
-    gains = closedloop.swarm_gains(kp, ki, kd, config)
+    gains = loopconfig.swarm_gains(kp, ki, kd, config)
     sp = _random_setpoints(rng, 400, 8) * 4
     run = closedloop.simulate(plant, gains, sp, config)
     assert run.rpm_q4.max() == RPM_MAX_Q4
@@ -135,7 +135,7 @@ def test_full_closed_loop_matches_a_scalar_loop_with_the_firmware_pid():
         plant = discrete.discretise(num, den, config.rate_hz)
         kp, ki, kd = _random_gains(rng, 4)
         sp = _random_setpoints(rng, 500, 1)[:, 0]
-        run = closedloop.simulate(plant, closedloop.swarm_gains(kp, ki, kd, config), sp,
+        run = closedloop.simulate(plant, loopconfig.swarm_gains(kp, ki, kd, config), sp,
                                   config)
         for j in range(4):
             want = _scalar_loop(plant, config, (int(kp[j]), int(ki[j]), int(kd[j])), sp)
@@ -150,11 +150,11 @@ def test_a_hill_at_the_plant_input_matches_a_scalar_loop_with_the_firmware_pid()
         num, den = _random_plant(rng)
         plant = discrete.discretise(num, den, config.rate_hz)
         dc_rpm = float(np.polyval(num, 0) / np.polyval(den, 0))
-        start = closedloop.operating_point(plant, config, 0.4 * dc_rpm)
+        start = operating.operating_point(plant, config, 0.4 * dc_rpm)
         kp, ki, kd = _random_gains(rng, 4)
         sp = np.full(400, start.rpm_q4)
         hill = np.r_[np.zeros(10), np.full(390, -0.05)]
-        run = closedloop.simulate(plant, closedloop.swarm_gains(kp, ki, kd, config), sp,
+        run = closedloop.simulate(plant, loopconfig.swarm_gains(kp, ki, kd, config), sp,
                                   config, start=start, load_duty=hill)
         assert np.any(run.duty_q27 != start.duty_q27)  # the loop answered the hill
         for j in range(4):
@@ -181,10 +181,10 @@ def test_a_start_at_an_operating_point_replays_the_firmware_exactly(config):
     num, den = _random_plant(rng)
     plant = discrete.discretise(num, den, config.rate_hz)
     dc_rpm = float(np.polyval(num, 0) / np.polyval(den, 0))
-    start = closedloop.operating_point(plant, config, 0.4 * dc_rpm)
+    start = operating.operating_point(plant, config, 0.4 * dc_rpm)
     kp, ki, kd = _random_gains(rng, 6)
     sp = closedloop.step_setpoint_q4(0.5 * dc_rpm, 3, config)
-    run = closedloop.simulate(plant, closedloop.swarm_gains(kp, ki, kd, config), sp, config,
+    run = closedloop.simulate(plant, loopconfig.swarm_gains(kp, ki, kd, config), sp, config,
                               start=start)
     # steady at R0, not at rest (to the duty's resolution: u0 is a duty_q27)
     assert run.rpm[0] == pytest.approx(0.4 * dc_rpm, abs=dc_rpm / DUTY_ONE)
@@ -193,7 +193,7 @@ def test_a_start_at_an_operating_point_replays_the_firmware_exactly(config):
         want = _firmware_duties_from(config, (kp[j], ki[j], kd[j]), start, sp,
                                      run.rpm_q4[:, j])
         assert np.array_equal(run.duty_q27[:, j], want), j
-    steady = closedloop.simulate(plant, closedloop.swarm_gains(kp, ki, kd, config),
+    steady = closedloop.simulate(plant, loopconfig.swarm_gains(kp, ki, kd, config),
                                  np.full(50, start.rpm_q4), config, start=start)
     assert np.all(steady.duty_q27 == start.duty_q27)  # held: nothing moves without a step
 
@@ -201,12 +201,12 @@ def test_a_start_at_an_operating_point_replays_the_firmware_exactly(config):
 def test_operating_point_is_the_equilibrium_of_its_duty():
     config = LoopConfig()
     plant = discrete.discretise([400.0], np.polymul([0.5, 1], [0.05, 1]), config.rate_hz)
-    op = closedloop.operating_point(plant, config, 200.0)
+    op = operating.operating_point(plant, config, 200.0)
     assert op.duty_q27 == round(0.5 * DUTY_ONE) and op.rpm_q4 == 200 * 16
     assert np.allclose(plant.a @ op.x + plant.b[:, 0] * 0.5, op.x)
     with pytest.raises(ValueError, match="outside the loop"):
-        closedloop.operating_point(plant, config, 390.0)  # needs 97.5 % duty
-    rest = closedloop.operating_point(plant, config, 0.0)
+        operating.operating_point(plant, config, 390.0)  # needs 97.5 % duty
+    rest = operating.operating_point(plant, config, 0.0)
     assert rest.duty_q27 == 0 and not rest.x.any()
 
 
@@ -216,8 +216,8 @@ def test_figures_from_an_operating_point_are_of_the_change():
     config = LoopConfig(delay_samples=0, d_filter_hz=0, duty_slew_pct_per_s=100 * 200)
     plant = discrete.discretise([400.0], [0.5, 1.0], config.rate_hz)
     kp_q23 = int(0.002 * 2**23)
-    gains = closedloop.swarm_gains([kp_q23], [0], [0], config)
-    start = closedloop.operating_point(plant, config, 150.0)
+    gains = loopconfig.swarm_gains([kp_q23], [0], [0], config)
+    start = operating.operating_point(plant, config, 150.0)
     sp = closedloop.step_setpoint_q4(250, 10, config)
     run = closedloop.simulate(plant, gains, sp, config, step_rpm=250, start=start)
     loop_gain = 400 * kp_q23 / 2**23
@@ -228,7 +228,7 @@ def test_figures_from_an_operating_point_are_of_the_change():
     assert m.itae[0] == pytest.approx((1 - frac) * 10**2 / 2, rel=0.02)
     assert m.peak_duty[0] == pytest.approx(start.duty_q27 / DUTY_ONE + loop_gain / 400 * 100,
                                            abs=1e-6)
-    again = closedloop.step_metrics(run, 250, from_rpm=150)  # the recorded-run path agrees
+    again = metrics.step_metrics(run, 250, from_rpm=150)  # the recorded-run path agrees
     assert all(np.array_equal(getattr(m, k), getattr(again, k)) for k in m.__dataclass_fields__)
     with pytest.raises(ValueError, match="differ from its start"):
         closedloop.simulate(plant, gains, sp, config, step_rpm=150, start=start)
@@ -239,9 +239,9 @@ def test_step_metrics_of_a_known_first_order_response():
     config = LoopConfig(delay_samples=0, d_filter_hz=0, duty_slew_pct_per_s=100 * 200)
     plant = discrete.discretise([400.0], [0.5, 1.0], config.rate_hz)
     kp_q23 = int(0.002 * 2**23)
-    gains = closedloop.swarm_gains([kp_q23], [0], [0], config)
+    gains = loopconfig.swarm_gains([kp_q23], [0], [0], config)
     run = closedloop.simulate(plant, gains, closedloop.step_setpoint_q4(100, 10, config), config)
-    m = closedloop.step_metrics(run, 100.0)
+    m = metrics.step_metrics(run, 100.0)
     final = 400 * kp_q23 / 2**23 / (1 + 400 * kp_q23 / 2**23)
     assert m.steady_state_error[0] == pytest.approx(1 - final, abs=2e-3)
     assert m.overshoot_percent[0] == 0.0
@@ -257,7 +257,7 @@ def test_margins_match_python_control_on_the_discrete_loop():
     plant = discrete.discretise([400.0], np.polymul([0.5, 1], [0.05, 1]), config.rate_hz)
     q = np.array([[0.01, 0.1, 0.0002], [0.03, 0.5, 0.001], [0.002, 0.02, 0.0]]) * 2**23
     q = np.rint(q).astype(np.int64)
-    gains = closedloop.swarm_gains(q[:, 0], q[:, 1], q[:, 2], config)
+    gains = loopconfig.swarm_gains(q[:, 0], q[:, 1], q[:, 2], config)
     ctl = gains.controller_tf()
     ours = discrete.margins(plant, ctl, config.delay_samples)
     dt = plant.dt_s
@@ -278,7 +278,7 @@ def test_peak_sensitivity_and_duty_noise_match_python_control():
     plant = discrete.discretise([400.0], np.polymul([0.5, 1], [0.05, 1]), config.rate_hz)
     q = np.rint(np.array([[0.01, 0.1, 0.0002], [0.03, 0.5, 0.001], [0.002, 0.02, 0.0]])
                 * 2**23).astype(np.int64)
-    ctl = closedloop.swarm_gains(q[:, 0], q[:, 1], q[:, 2], config).controller_tf()
+    ctl = loopconfig.swarm_gains(q[:, 0], q[:, 1], q[:, 2], config).controller_tf()
     ours = discrete.margins(plant, ctl, config.delay_samples)
     noise = discrete.duty_noise_gain(plant, ctl, config.delay_samples)
     dt = plant.dt_s
@@ -302,7 +302,7 @@ def test_margins_on_the_shared_parts_equal_those_computed_afresh():
     config = LoopConfig()
     rng = np.random.default_rng(12)
     q = np.rint(rng.uniform(0, 1, (40, 3)) * [0.05, 2.0, 0.004] * 2**23).astype(np.int64)
-    ctl = closedloop.swarm_gains(q[:, 0], q[:, 1], q[:, 2], config).controller_tf()
+    ctl = loopconfig.swarm_gains(q[:, 0], q[:, 1], q[:, 2], config).controller_tf()
     for num, den in (([400.0], np.polymul([0.5, 1], [0.05, 1])), (PAPER_NUM, PAPER_DEN)):
         for delay in (0, 1, 3):
             plant = discrete.discretise(num, den, config.rate_hz)
@@ -358,7 +358,7 @@ def test_kernel_as_plain_python_gives_the_compiled_results():
     rng = np.random.default_rng(3)
     plant = discrete.discretise(*_random_plant(rng), config.rate_hz)
     kp, ki, kd = _random_gains(rng, 3)
-    gains = closedloop.swarm_gains(kp, ki, kd, config)
+    gains = loopconfig.swarm_gains(kp, ki, kd, config)
     sp = closedloop.step_setpoint_q4(300.0, 2.0, config)
     fast = closedloop.simulate(plant, gains, sp, config, step_rpm=300.0)
     slow = closedloop.simulate(plant, gains, sp, config, step_rpm=300.0, compiled=False)
@@ -379,8 +379,9 @@ def _driver_outputs(kernel, plant, gains, sp, config, step_rpm, record, start, l
 
 @pytest.mark.parametrize("config", CONFIGS, ids=range(len(CONFIGS)))
 def test_lockstep_driver_gives_the_reference_loops_bits(config):
-    # simulate's compiled driver runs the step functions time-major; _loop runs them candidate
-    # by candidate (the plain-Python baseline): the same numbers, bit for bit, in every output.
+    # simulate's compiled driver runs the step functions time-major; kernels.loop runs them
+    # candidate by candidate (the plain-Python baseline): the same numbers, bit for bit, in every
+    # output.
     rng = np.random.default_rng(40 + config.rate_hz)
     lags = [[1.0 / rng.uniform(5, 60), 1.0] for _ in range(4)]
     for order, n in ((1, 1), (2, 7), (3, 12), (4, 5)):  # the paper's order 3 has a zero
@@ -391,7 +392,7 @@ def test_lockstep_driver_gives_the_reference_loops_bits(config):
         plant = discrete.discretise(num, den, config.rate_hz)
         dc_rpm = float(np.polyval(num, 0) / np.polyval(den, 0))
         kp, ki, kd = _random_gains(rng, max(n, 3))
-        gains = closedloop.swarm_gains(kp[:n], ki[:n], kd[:n], config)
+        gains = loopconfig.swarm_gains(kp[:n], ki[:n], kd[:n], config)
         steps = closedloop.step_setpoint_q4(0.3 * dc_rpm, 2, config).shape[0]
         hill = np.r_[np.zeros(20), np.full(steps - 20, -0.05)]  # one value a step: the kernels
         # index it unchecked (a shorter array read past its end: garbage, different each run)
@@ -403,10 +404,10 @@ def test_lockstep_driver_gives_the_reference_loops_bits(config):
                 (0.0, _random_setpoints(rng, 300, n), None, True, None),
                 (0.3 * dc_rpm, closedloop.step_setpoint_q4(0.3 * dc_rpm, 2, config), None, True,
                  hill)):
-            start = closedloop.operating_point(plant, config, start_rpm)
-            want = _driver_outputs(closedloop._loop, plant, gains, sp, config, step_rpm,
+            start = operating.operating_point(plant, config, start_rpm)
+            want = _driver_outputs(kernels.loop, plant, gains, sp, config, step_rpm,
                                    record, start, load)
-            got = _driver_outputs(closedloop._lockstep, plant, gains, sp, config, step_rpm,
+            got = _driver_outputs(kernels.lockstep, plant, gains, sp, config, step_rpm,
                                   record, start, load)
             for w, g in zip(want, got, strict=True):
                 assert np.array_equal(w, g, equal_nan=True), (plant.order, n, start_rpm)
@@ -418,11 +419,11 @@ def test_lockstep_driver_is_valid_python_too():
     config = CONFIGS[3]  # delay 3, slew
     plant = discrete.discretise(PAPER_NUM, PAPER_DEN, config.rate_hz)
     kp, ki, kd = _random_gains(np.random.default_rng(9), 3)
-    gains = closedloop.swarm_gains(kp, ki, kd, config)
+    gains = loopconfig.swarm_gains(kp, ki, kd, config)
     sp = closedloop.step_setpoint_q4(1.0, 0.4, config)
-    start = closedloop.operating_point(plant, config, 0.0)
-    want = _driver_outputs(closedloop._loop, plant, gains, sp, config, 1.0, True, start)
-    got = _driver_outputs(jit.plain(closedloop._lockstep), plant, gains, sp, config, 1.0, True,
+    start = operating.operating_point(plant, config, 0.0)
+    want = _driver_outputs(kernels.loop, plant, gains, sp, config, 1.0, True, start)
+    got = _driver_outputs(jit.plain(kernels.lockstep), plant, gains, sp, config, 1.0, True,
                           start)
     for w, g in zip(want, got, strict=True):
         assert np.array_equal(w, g, equal_nan=True)
@@ -432,10 +433,10 @@ def test_figures_measured_while_running_equal_those_of_the_recorded_run():
     config = LoopConfig()
     plant = discrete.discretise([400.0], np.polymul([0.5, 1], [0.05, 1]), config.rate_hz)
     kp, ki, kd = _random_gains(np.random.default_rng(8), 6)
-    gains = closedloop.swarm_gains(kp, ki, kd, config)
+    gains = loopconfig.swarm_gains(kp, ki, kd, config)
     run = closedloop.simulate(plant, gains, closedloop.step_setpoint_q4(150, 5, config), config,
                               step_rpm=150.0)
-    again = closedloop.step_metrics(run, 150.0)
+    again = metrics.step_metrics(run, 150.0)
     for j in range(6):
         assert run.metrics.row(j) == again.row(j)
     quiet = closedloop.simulate(plant, gains, closedloop.step_setpoint_q4(150, 5, config),
@@ -452,20 +453,20 @@ def test_figures_are_of_the_speed_as_measured_in_rpm_q4():
     def itae(rpm_offset):
         rpm = np.full((t.size, 1), 200.0 + rpm_offset)
         rpm[0] = 0.0
-        run = closedloop.LoopRun(t_s=t, rpm=rpm, rpm_q4=np.rint(rpm * 16).astype(np.int64),
+        run = metrics.LoopRun(t_s=t, rpm=rpm, rpm_q4=np.rint(rpm * 16).astype(np.int64),
                                  duty_q27=np.full((t.size, 1), DUTY_ONE // 2), config=config)
-        return closedloop.step_metrics(run, 200.0).itae[0]
+        return metrics.step_metrics(run, 200.0).itae[0]
 
     assert itae(-0.03) == itae(0.03) == 0.0
     assert itae(-0.04) == pytest.approx(np.sum(t[1:]) / config.rate_hz / 16 / 200)
     plant = discrete.discretise([400.0], np.polymul([0.5, 1], [0.05, 1]), config.rate_hz)
-    gains = closedloop.swarm_gains(*_random_gains(np.random.default_rng(3), 4), config)
+    gains = loopconfig.swarm_gains(*_random_gains(np.random.default_rng(3), 4), config)
     run = closedloop.simulate(plant, gains, closedloop.step_setpoint_q4(150, 5, config), config,
                               step_rpm=150.0)
-    quantised = closedloop.LoopRun(t_s=run.t_s, rpm=np.rint(run.rpm * 16) / 16,
+    quantised = metrics.LoopRun(t_s=run.t_s, rpm=np.rint(run.rpm * 16) / 16,
                                    rpm_q4=run.rpm_q4, duty_q27=run.duty_q27, config=config)
     for j in range(4):
-        assert closedloop.step_metrics(quantised, 150.0).row(j) == run.metrics.row(j)
+        assert metrics.step_metrics(quantised, 150.0).row(j) == run.metrics.row(j)
 
 
 def test_stability_test_agrees_with_the_roots():
@@ -479,3 +480,9 @@ def test_stability_test_agrees_with_the_roots():
     with_one = np.array([np.convolve(p, [1.0, -1.0]) for p in polys])
     discrete._schur_cohn(with_one, np.ones(400, dtype=bool), got)
     assert np.array_equal(got, want)
+
+
+def test_the_kernels_table_has_one_column_per_step_figure():
+    import dataclasses
+
+    assert kernels.METRICS == len(dataclasses.fields(metrics.StepMetrics))

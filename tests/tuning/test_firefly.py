@@ -4,13 +4,13 @@ import numpy as np
 import pytest
 
 from bench import bench_tune
-from host.tuning import closedloop, discrete, engine, firefly
+from host.tuning import discrete, engine, firefly, loopconfig
 
 MOTOR = ([400.0], np.polymul([0.5, 1.0], [0.05, 1.0]))
 
 
 def _problem(horizon_s=3.0):
-    config = closedloop.LoopConfig()
+    config = loopconfig.LoopConfig()
     plant = discrete.discretise(*MOTOR, config.rate_hz)
     return engine.Problem(plant, config, setpoint_rpm=200.0, horizon_s=horizon_s)
 

@@ -1,0 +1,102 @@
+"""The plant a tuning run is set on: the model as tuning sees it and the tuning problem built on
+it (operating point, the ride's step, hill and noise), every input checked."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from firmware.fixedpoint import DUTY_ONE
+from host.errors import HostError
+from host.tuning import discrete, engine, operating
+
+RIDE_STEP = 0.05  # the ride's small step: 5 % of the operating point's speed
+
+
+@dataclass(frozen=True)
+class Model:
+    """What tuning needs from model.json: the continuous plant, its operating point's speed
+    (rpm; 0 when not known), its dead time (s) and the file's hash."""
+
+    num: np.ndarray
+    den: np.ndarray
+    sha256: str
+    operating_point_rpm: float = 0.0
+    dead_time_s: float = 0.0
+    gate_refusal: str | None = None  #: why identify's fit gate failed (None: it passed)
+
+
+def ride(model: Model, hill_duty, noise_rpm, pole_pairs, hall_avg, edge_jitter_us,
+          from_rpm) -> engine.Ride:
+    """The hill and the measurement's noise (the hall estimator's at the operating point)."""
+    if not (math.isfinite(hill_duty) and -0.5 <= hill_duty <= 0.5 and hill_duty != 0):
+        raise HostError(f"--hill {hill_duty:g}: want a duty step, -0.5..0.5 and not 0")
+    if noise_rpm is not None:
+        if not (math.isfinite(noise_rpm) and 0 <= noise_rpm <= 100):
+            raise HostError(f"--noise-rpm {noise_rpm:g} must be 0..100 rpm")
+        return engine.Ride(hill_duty=hill_duty, noise_rpm=noise_rpm)
+    rpm = operating_rpm(model) if from_rpm in (None, 0) else from_rpm
+    if not (1 <= pole_pairs <= 100 and 1 <= hall_avg <= 48 and math.isfinite(edge_jitter_us)
+            and 0 <= edge_jitter_us <= 10_000):
+        raise HostError("--pole-pairs must be 1..100, --hall-avg 1..48, --edge-jitter-us "
+                        "0..10000")
+    noise = engine.hall_noise_rpm(max(rpm, 1.0), pole_pairs, hall_avg, edge_jitter_us)
+    return engine.Ride(hill_duty=hill_duty, noise_rpm=noise)
+
+
+def operating_rpm(model: Model) -> float:
+    """The model's operating point, else half the speed at full duty."""
+    if model.operating_point_rpm > 0:
+        return model.operating_point_rpm
+    return 0.5 * dc_rpm(model)
+
+
+def dc_rpm(model: Model) -> float:
+    return float(np.polyval(model.num, 0.0) / np.polyval(model.den, 0.0))
+
+
+def problem(model: Model, objective, setpoint_rpm, horizon_s, config, max_overshoot,
+             from_rpm=None, max_ms=1.7, ride: engine.Ride | None = None,
+             plant_delay: int = 0) -> engine.Problem:
+    """The tuning problem; the plant behind ``plant_delay`` periods of its own dead time."""
+    if not (0 < config.duty_max_pct <= 100 and config.duty_slew_pct_per_s > 0):
+        raise HostError("--duty-max-pct must be 1..100 and --duty-slew-pct-per-s > 0")
+    try:
+        config.firmware_pid()
+        config.firmware_output()
+        plant = discrete.with_input_delay(
+            discrete.discretise(model.num, model.den, config.rate_hz), plant_delay)
+    except ValueError as exc:
+        raise HostError(f"cannot tune: {exc}") from exc
+    if not (math.isfinite(horizon_s) and 0 < horizon_s <= 600):
+        raise HostError("--horizon must be > 0 and at most 600 s")
+    if not (math.isfinite(max_ms) and max_ms > 1):
+        raise HostError(f"--max-ms {max_ms:g} must be > 1")
+    if from_rpm is None:
+        from_rpm = operating_rpm(model) if objective == "ride" else 0.0
+    if setpoint_rpm is None:
+        setpoint_rpm = (from_rpm * (1 + RIDE_STEP) if objective == "ride" and from_rpm > 0
+                        else 0.5 * dc_rpm(model))
+    if not (math.isfinite(setpoint_rpm) and 0 < setpoint_rpm < 2000):
+        raise HostError(f"setpoint {setpoint_rpm:g} rpm is outside 0 < rpm < 2000 "
+                        "(give --setpoint)")
+    if not (math.isfinite(from_rpm) and 0 <= from_rpm < 2000 and from_rpm != setpoint_rpm):
+        raise HostError(f"--from-rpm {from_rpm:g} must be 0 <= rpm < 2000 and differ from the "
+                        f"setpoint {setpoint_rpm:g} rpm")
+    problem = engine.Problem(plant, config, setpoint_rpm, horizon_s, objective,
+                             engine.Constraints(max_overshoot_percent=max_overshoot), from_rpm,
+                             engine.Limits(max_ms=max_ms), ride or engine.Ride())
+    try:
+        problem.start()
+        if objective == "ride":
+            hold = problem.from_rpm or problem.setpoint_rpm
+            start = operating.operating_point(plant, config, hold)  # the hill's start
+            need = start.duty_q27 / DUTY_ONE - problem.ride.hill_duty
+            if not 0 <= need <= config.out_max_q27 / DUTY_ONE:
+                raise ValueError(f"holding {hold:g} rpm on the hill needs duty {need:.3f}, "
+                                 "outside the loop's limits")
+    except ValueError as exc:
+        raise HostError(f"--from-rpm {from_rpm:g}: {exc}") from exc
+    return problem
