@@ -213,7 +213,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         result = run_chain(args.plant, args.out, args.speed, args.rpm, small, wanted)
         draw(args.out, result["gains"], sorted(set(result["measured"])
-                                                & set(result["small"]["measured"])))
+                                               & set(result["small"]["measured"])))
     except DemoError as exc:
         print(f"demo: {exc}", file=sys.stderr)
         return 1

@@ -183,7 +183,7 @@ class Until:
 
 
 def excitation(kind: str, amplitude: float, order: int | None, seed: int, bit_ms: float,
-                f0: float, f1: float, seconds: float, rate_hz: int) -> Excitation:
+               f0: float, f1: float, seconds: float, rate_hz: int) -> Excitation:
     if kind == "prbs":
         return prbs(amplitude, order, seed, bit_ms, seconds, rate_hz)
     if kind == "step":

@@ -84,6 +84,6 @@ def _show(lnk: linkmod.Link, tracker: telemetry.Tracker, seconds: float | None) 
         if now - last_draw >= REFRESH_S:
             rate = tracker.frames / (now - t0)
             text = format_line(row, frame.ftype == protocol.T_TELEM, hall, tracker.lost,
-                         lnk.decoder.bad_frames(), rate)
+                               lnk.decoder.bad_frames(), rate)
             click.echo("\r" + text, err=True, nl=False)
             last_draw = now

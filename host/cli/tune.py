@@ -37,8 +37,8 @@ def load_model(path: str) -> plant.Model:
     raw = read_bytes(p, "model file", JSON_MAX_BYTES)
     model = modelfile.read_model(p)
     return plant.Model(np.asarray(model.num, float), np.asarray(model.den, float),
-                 hashlib.sha256(raw).hexdigest(), float(model.operating_point_rpm),
-                 float(model.dead_time_s), modelfile.gate_refusal(model, path))
+                       hashlib.sha256(raw).hexdigest(), float(model.operating_point_rpm),
+                       float(model.dead_time_s), modelfile.gate_refusal(model, path))
 
 
 def _check_gate(model: plant.Model, force: bool) -> None:
@@ -151,7 +151,7 @@ def command(model_path, method, objective, setpoint_rpm, from_rpm, horizon_s, ma
                                    duty_slew_pct_per_s=duty_slew_pct_per_s)
     ride = plant.ride(model, hill_duty, noise_rpm, pole_pairs, hall_avg, edge_jitter_us, from_rpm)
     problem = plant.problem(model, objective, setpoint_rpm, horizon_s, config, max_overshoot,
-                       from_rpm, max_ms, ride, plant_delay)
+                            from_rpm, max_ms, ride, plant_delay)
     problem, results, ff_runs, widened = _run_methods(problem, model, method, bounds, seed,
                                                       runs, relay, quiet=as_json)
     best = choice.choose(problem, results)

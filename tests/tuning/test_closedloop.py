@@ -454,7 +454,7 @@ def test_figures_are_of_the_speed_as_measured_in_rpm_q4():
         rpm = np.full((t.size, 1), 200.0 + rpm_offset)
         rpm[0] = 0.0
         run = metrics.LoopRun(t_s=t, rpm=rpm, rpm_q4=np.rint(rpm * 16).astype(np.int64),
-                                 duty_q27=np.full((t.size, 1), DUTY_ONE // 2), config=config)
+                              duty_q27=np.full((t.size, 1), DUTY_ONE // 2), config=config)
         return metrics.step_metrics(run, 200.0).itae[0]
 
     assert itae(-0.03) == itae(0.03) == 0.0
@@ -464,7 +464,7 @@ def test_figures_are_of_the_speed_as_measured_in_rpm_q4():
     run = closedloop.simulate(plant, gains, closedloop.step_setpoint_q4(150, 5, config), config,
                               step_rpm=150.0)
     quantised = metrics.LoopRun(t_s=run.t_s, rpm=np.rint(run.rpm * 16) / 16,
-                                   rpm_q4=run.rpm_q4, duty_q27=run.duty_q27, config=config)
+                                rpm_q4=run.rpm_q4, duty_q27=run.duty_q27, config=config)
     for j in range(4):
         assert metrics.step_metrics(quantised, 150.0).row(j) == run.metrics.row(j)
 
