@@ -21,12 +21,13 @@ import numpy as np
 from firmware import protocol_host as protocol
 from firmware.fixedpoint import RPM_ONE
 from host import faults
-from host.board import capture, motion
+from host.board import capture, motion, state
 from host.board import link as linkmod
 from host.errors import HostError
+from host.files import backupfile
 from host.files.gainsfile import Gains
 from host.files.modelfile import Model
-from host.tuning import discrete, engine, loopconfig
+from host.tuning import engine, loopconfig
 
 REFRESH_MS = 50  # 20 Hz page updates; every row goes to the page, none is skipped
 STATUS_MS = 1000
@@ -38,15 +39,10 @@ def predict(model: Model, gains: Gains, from_rpm: float, to_rpm: float,
             seconds: float) -> tuple[np.ndarray, np.ndarray]:
     """The tuner's step response (t s, rpm) of ``gains`` on ``model``: the firmware's
     fixed-point loop (`engine.evaluate`), from ``from_rpm`` held steady to ``to_rpm``."""
-    config = loopconfig.LoopConfig(rate_hz=gains.rate_hz, d_filter_hz=gains.d_filter_hz,
-                                   **{k: v for k, v in (
-                                       ("duty_max_pct", gains.duty_max_pct),
-                                       ("duty_slew_pct_per_s", gains.duty_slew_pct_per_s))
-                                      if v is not None})
     try:
-        plant = discrete.discretise(model.num, model.den, config.rate_hz)
-        problem = engine.Problem(plant, config, to_rpm, seconds, from_rpm=from_rpm)
-        ev = engine.evaluate(problem, np.array([[gains.kp, gains.ki, gains.kd]]), record=True)
+        ev = engine.predict_step(model.num, model.den, loopconfig.from_gains(gains),
+                                 [gains.kp, gains.ki, gains.kd], from_rpm, to_rpm, seconds,
+                                 record=True)
     except ValueError as exc:
         raise HostError(f"cannot predict the step {from_rpm:g} -> {to_rpm:g} rpm: {exc}") from exc
     assert ev.run.rpm is not None
@@ -158,10 +154,10 @@ class Session:
                 else f"still active: {faults.explain(still, self.url)}")
 
     def backup(self, path: str) -> str:
-        from host.cli import backup as cmd_backup
-
-        with contextlib.redirect_stdout(None):
-            cmd_backup.command.callback(port=self.url, out_path=path, baud=115200)
+        """`host backup` into ``path``, on a link of its own."""
+        with linkmod.Link(self.url) as lnk:
+            doc = state.backup_doc(lnk)
+        backupfile.write(path, doc)
         return f"backup written to {path}"
 
     def start_recording(self, path: str) -> str:

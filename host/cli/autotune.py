@@ -29,7 +29,6 @@ of the Nyquist curve, G(j 2 pi / Pu) = -1 / Ku -- run on the firmware's fixed-po
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 
@@ -38,13 +37,14 @@ import click
 from firmware import excite
 from firmware import protocol_host as protocol
 from firmware.app import Config, duty_limits_q27
-from firmware.fixedpoint import DUTY_ONE, RPM_ONE
+from firmware.fixedpoint import DUTY_ONE, RPM_ONE, gain_to_q23
 from firmware.pid import period_us
 from host import faults
 from host.board import capture, settle
 from host.board import link as linkmod
 from host.errors import HostError
 from host.files import gainsfile
+from host.files.readfile import sha256_hex
 from host.tuning import zn
 
 DUTY_MAX = 0.95  # the firmware's output limit
@@ -179,13 +179,13 @@ def warnings(a_rpm: float, eps: float, ult: zn.Ultimate, board: dict) -> list[st
 def write_gains(path: str, row: dict, rate_hz: int, setpoint_rpm: float, csv_path: str) -> None:
     from host.tuning import relay  # numpy, numba: only to write the gains
 
-    q23 = [round(row[k] * (1 << 23)) for k in ("kp", "ki", "kd")]
-    digest = hashlib.sha256(open(csv_path, "rb").read()).hexdigest()
+    q23 = [gain_to_q23(row[k]) for k in ("kp", "ki", "kd")]
+    digest = sha256_hex(csv_path)
     objective = {"name": "none: Ziegler-Nichols PID rule from a relay test",
                  "horizon_s": relay.PREDICTION_HORIZON_S, "setpoint_rpm": setpoint_rpm,
                  "units": "predicted on a first-order-plus-dead-time fit of the test"}
     method_row = {k: v for k, v in row.items() if k in gainsfile.METHOD_FIELDS}
-    gainsfile.write(path, gainsfile.Gains(*q23, METHOD, rate_hz, relay.D_FILTER_HZ, objective,
+    gainsfile.write(path, gainsfile.Gains(*q23, METHOD, rate_hz, Config.d_filter_hz, objective,
                                           digest, {METHOD: method_row}))
 
 

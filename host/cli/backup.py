@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import time
-
 import click
 
 from host.board import link as linkmod
-from host.cli.status import read_status
+from host.board import state
 from host.files import backupfile
 
 
@@ -19,11 +17,7 @@ def command(port: str, out_path: str, baud: int) -> None:
     """Save what the board at PORT runs: firmware version, control rate, gains, and every
     limit and failsafe setting; `host restore PORT board.json` puts the gains back."""
     with linkmod.Link(port, baud) as lnk:
-        s = read_status(lnk)
-    doc = {key: s[key] for key in ("firmware_version", "protocol_version", "rate_hz",
-                                   "gains_from", "config", "port")}
-    doc["gains"] = {k: s["gains"][k] for k in ("kp_q23", "ki_q23", "kd_q23")}
-    doc["taken"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
+        doc = state.backup_doc(lnk)
     backupfile.write(out_path, doc)
     g = doc["gains"]
     click.echo(f"{out_path}: firmware {doc['firmware_version']}, {doc['rate_hz']} Hz, "

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import json
 from pathlib import Path
 
@@ -101,9 +100,10 @@ def _fit(idf, path: Path, record, poles: int, zeros: int, auto_order: bool, max_
 
 def _model(result, run_csv: Path, gate_failures):
     from host.files.modelfile import Model
+    from host.files.readfile import sha256_hex
 
     m, unc = result.model, result.model.uncertainty
-    source = {"file": run_csv.name, "sha256": hashlib.sha256(run_csv.read_bytes()).hexdigest(),
+    source = {"file": run_csv.name, "sha256": sha256_hex(run_csv),
               "samples": len(result.record.duty), "filled_samples": result.record.filled_samples,
               "estimation_samples": result.split, "initial_state": m.initial_state,
               "method": "SRIVC initialisation, output-error refinement (ZOH)",

@@ -16,7 +16,7 @@ from firmware import protocol_host as protocol
 from host import faults
 from host.board import link as linkmod
 from host.board import telemetry
-from host.cli.status import hall_text
+from host.board.state import hall_text
 from host.errors import HostError
 
 REFRESH_S = 0.2

@@ -18,6 +18,7 @@ from firmware.pid import coefficients
 from host.board import link as linkmod
 from host.errors import HostError, NoAnswer, Refused
 from host.files import gainsfile
+from host.tuning.limits import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
 
 
 def choose(gains: gainsfile.Gains, method: str | None) -> tuple[str, tuple[int, int, int]]:
@@ -37,11 +38,6 @@ def choose(gains: gainsfile.Gains, method: str | None) -> tuple[str, tuple[int, 
     return name, q23
 
 
-# The tuner's limits (host.tuning.engine.Constraints; a test keeps them equal): not imported
-# from there because host.tuning.engine pulls in numba and the tuner, start-up a serial command
-# need not pay.
-MIN_GAIN_MARGIN_DB = 6.0
-MIN_PHASE_MARGIN_DEG = 30.0
 
 
 def margin_problems(row: dict) -> list[str]:
@@ -184,7 +180,7 @@ def command(port: str, gains_path: str, method: str | None, save: bool, force: b
     what = f"{gains_path} (method {name})"
     row = dict(gains.methods[name])
     if model_path is not None:  # the margins of what is pushed, on the model it names
-        from host.cli.trial import predict
+        from host.cli.tune import predict
 
         obj = gains.objective
         margins, _ = predict(model_path, gains, q23, float(obj.get("from_rpm", 0.0)),

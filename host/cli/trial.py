@@ -58,29 +58,6 @@ BAND_MIN_RPM = 1.0
 BAND_NOISE = 4.0  # the supervisor's noise band: this many standard deviations of the speed
 
 
-def predict(model_path: str, gains: gainsfile.Gains, q23: tuple[int, int, int],
-            from_rpm: float, to_rpm: float, horizon_s: float) -> tuple[dict, dict]:
-    """(margins, step figures) of these q23 gains on the model, on the board's loop."""
-    from host.cli.tune import load_model
-    from host.tuning import discrete, engine, loopconfig
-
-    model = load_model(model_path)
-    config = loopconfig.LoopConfig(
-        rate_hz=gains.rate_hz, d_filter_hz=gains.d_filter_hz,
-        duty_max_pct=gains.duty_max_pct or loopconfig.LoopConfig.duty_max_pct,
-        duty_slew_pct_per_s=gains.duty_slew_pct_per_s
-        or loopconfig.LoopConfig.duty_slew_pct_per_s)
-    try:
-        plant = discrete.discretise(model.num, model.den, gains.rate_hz)
-        problem = engine.Problem(plant, config, to_rpm, horizon_s, from_rpm=from_rpm)
-        ev = engine.evaluate(problem, np.array([q23], float) / (1 << 23))
-    except ValueError as exc:
-        raise HostError(f"cannot predict the trial on {model_path}: {exc}") from exc
-    margins = {"gain_margin_db": float(ev.margins.gain_margin_db[0]),
-               "phase_margin_deg": float(ev.margins.phase_margin_deg[0])}
-    return margins, ev.metrics.row(0)
-
-
 def verdict(measured: dict, predicted: dict) -> str | None:
     """None if the measured step is within `TOLERANCE` of the prediction, else why not."""
     t = TOLERANCE
@@ -178,6 +155,8 @@ def _checks(model_path, gains, q23, r0, r1, seconds, force):
                             "trial compares the wheel with its prediction (--force tries them "
                             "unchecked)")
         return None, None
+    from host.cli.tune import predict  # numpy, numba: only with a model to predict on
+
     margins, predicted = predict(model_path, gains, q23, r0, r1, seconds)
     from host.cli.push import margin_problems
 

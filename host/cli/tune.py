@@ -11,7 +11,6 @@ is chosen.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import math
 from pathlib import Path
@@ -21,24 +20,39 @@ import click
 import numpy as np
 
 from firmware.app import Config as FirmwareConfig
-from firmware.fixedpoint import DUTY_ONE, GAIN_Q
+from firmware.fixedpoint import DUTY_ONE, gain_to_q23
 from host.errors import HostError
 from host.files import gainsfile
-from host.tuning import choice, engine, firefly, loopconfig, plant, zn
+from host.tuning import choice, engine, firefly, limits, loopconfig, plant, zn
 
 
 def load_model(path: str) -> plant.Model:
     """Read model.json through `host.files.modelfile` (its one parser: it checks ``dead_time_s``,
     0 in files that do not hold it) and hash the file."""
     from host.files import modelfile
-    from host.files.readfile import JSON_MAX_BYTES, read_bytes
+    from host.files.readfile import JSON_MAX_BYTES, read_bytes, sha256_hex
 
-    p = Path(path)
-    raw = read_bytes(p, "model file", JSON_MAX_BYTES)
-    model = modelfile.read_model(p)
+    read_bytes(path, "model file", JSON_MAX_BYTES)  # a FIFO or a huge file: refused as a model file
+    model = modelfile.read_model(path)
     return plant.Model(np.asarray(model.num, float), np.asarray(model.den, float),
-                       hashlib.sha256(raw).hexdigest(), float(model.operating_point_rpm),
+                       sha256_hex(path), float(model.operating_point_rpm),
                        float(model.dead_time_s), modelfile.gate_refusal(model, path))
+
+
+def predict(model_path: str, gains: gainsfile.Gains, q23: tuple[int, int, int],
+            from_rpm: float, to_rpm: float, horizon_s: float) -> tuple[dict, dict]:
+    """(margins, step figures) of these q23 gains on the model, on the board's loop."""
+    from host.tuning import engine, loopconfig
+
+    model = load_model(model_path)
+    try:
+        ev = engine.predict_step(model.num, model.den, loopconfig.from_gains(gains),
+                                 np.array(q23, float) / (1 << 23), from_rpm, to_rpm, horizon_s)
+    except ValueError as exc:
+        raise HostError(f"cannot predict the trial on {model_path}: {exc}") from exc
+    margins = {"gain_margin_db": float(ev.margins.gain_margin_db[0]),
+               "phase_margin_deg": float(ev.margins.phase_margin_deg[0])}
+    return margins, ev.metrics.row(0)
 
 
 def _check_gate(model: plant.Model, force: bool) -> None:
@@ -97,7 +111,7 @@ def _parse_relay(text: str | None) -> zn.Ultimate | None:
                    "ride the model's operating point, else 0).")
 @click.option("--horizon", "horizon_s", type=float, default=10.0, show_default=True,
               help="Step (and hill) length in s.")
-@click.option("--max-ms", type=float, default=1.7, show_default=True,
+@click.option("--max-ms", type=float, default=limits.MAX_MS, show_default=True,
               help="Hard limit on the peak sensitivity max |1/(1+L)|.")
 @click.option("--hill", "hill_duty", type=float, default=-0.05, show_default=True,
               help="The hill: a duty step at the plant's input (negative: uphill).")
@@ -242,7 +256,7 @@ def _gains_doc(problem, results, best, sha, ff_runs: FireflyRuns | None, widened
     for name, ev in results.items():
         row = ev.row(0)
         methods[name] = {k: row[k] for k in gainsfile.METHOD_FIELDS + gainsfile.RIDE_FIELDS}
-    q = np.rint(results[best].gains[0] * (1 << GAIN_Q)).astype(int)
+    q = [gain_to_q23(g) for g in results[best].gains[0]]
     objective = {"name": problem.objective, "horizon_s": problem.horizon_s,
                  "setpoint_rpm": problem.setpoint_rpm, "from_rpm": problem.from_rpm,
                  "units": engine.OBJECTIVES[problem.objective],

@@ -8,6 +8,7 @@ Each failure is one `HostError`: ``cannot read <what> <path>: <why>``.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import stat
@@ -53,6 +54,16 @@ def read_bytes(path: str | os.PathLike[str], what: str, max_bytes: int) -> bytes
     if size > max_bytes:
         raise _error(path, what, _too_large(max_bytes))
     return b"".join(chunks)
+
+
+def sha256_hex(path: str | os.PathLike[str]) -> str:
+    """The SHA-256 of the file's bytes as hex: what a model or gains file records of the file it
+    was made from (run log, model.json).  Read in chunks, the file closed whatever happens."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(_CHUNK), b""):
+            digest.update(chunk)
+    return digest.hexdigest()
 
 
 def loads_json(text: str | bytes, parse_constant=None):

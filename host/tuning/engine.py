@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from firmware.fixedpoint import DUTY_ONE, GAIN_Q, KD_MAX, KI_MAX, KP_MAX, RPM_MAX_Q4
-from host.tuning import closedloop, discrete, firefly, loopconfig, metrics, operating, zn
+from host.tuning import closedloop, discrete, firefly, limits, loopconfig, metrics, operating, zn
 
 _GAIN_MAX = np.array([KP_MAX, KI_MAX, KD_MAX], float)
 _Q23 = float(1 << GAIN_Q)
@@ -36,8 +36,8 @@ class Constraints:
 
     max_overshoot_percent: float = 10.0
     max_saturated_s: float | None = None
-    min_gain_margin_db: float = 6.0
-    min_phase_margin_deg: float = 30.0
+    min_gain_margin_db: float = limits.MIN_GAIN_MARGIN_DB
+    min_phase_margin_deg: float = limits.MIN_PHASE_MARGIN_DEG
     weight: float = 10.0
 
 
@@ -49,9 +49,9 @@ class Limits:
     loop; and the step must settle (inside +-2 %, so with no offset) within the horizon.
     """
 
-    max_ms: float = 1.7
-    min_gain_margin_db: float = 6.0
-    min_phase_margin_deg: float = 30.0
+    max_ms: float = limits.MAX_MS
+    min_gain_margin_db: float = limits.MIN_GAIN_MARGIN_DB
+    min_phase_margin_deg: float = limits.MIN_PHASE_MARGIN_DEG
 
 
 # The ride objective's weights, chosen on training plants the benchmark does not report
@@ -180,6 +180,16 @@ def quantise(gains: np.ndarray) -> np.ndarray:
     """Gains (N, 3) -> q23 integers (N, 3), clipped into the firmware's ranges."""
     q = np.rint(np.asarray(gains, float) * _Q23)
     return np.clip(q, 0, _GAIN_MAX * _Q23 - 1).astype(np.int64)
+
+
+def predict_step(num, den, config: loopconfig.LoopConfig, gains: np.ndarray, from_rpm: float,
+                 to_rpm: float, horizon_s: float, record: bool = False) -> Evaluation:
+    """One gain set (kp, ki, kd) on the continuous model num/den in the board's loop: the step
+    ``from_rpm`` (held steady; 0: rest) -> ``to_rpm``.  ValueError for a model or a loop the
+    board could not run."""
+    plant = discrete.discretise(num, den, config.rate_hz)
+    problem = Problem(plant, config, to_rpm, horizon_s, from_rpm=from_rpm)
+    return evaluate(problem, np.asarray(gains, float).reshape(1, 3), record=record)
 
 
 def evaluate(problem: Problem, gains: np.ndarray, record: bool = False,

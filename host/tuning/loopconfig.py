@@ -111,3 +111,11 @@ def swarm_gains(kp_q23, ki_q23, kd_q23, config: LoopConfig) -> SwarmGains:
     cols = np.array(rows, dtype=np.int64).reshape(len(rows), 12).T.copy()
     return SwarmGains(*cols[:7], pole_q14=int(cols[7][0]), kd_step=cols[8], e_lim_p=cols[9],
                       e_lim_i=cols[10], dy_lim=cols[11])
+
+
+def from_gains(gains) -> LoopConfig:
+    """The loop a gains file (`host.files.gainsfile.Gains`) was tuned for: its rate and filter,
+    its duty limit and slew where it records them (else the firmware's defaults)."""
+    extra = {k: v for k, v in (("duty_max_pct", gains.duty_max_pct),
+                               ("duty_slew_pct_per_s", gains.duty_slew_pct_per_s)) if v}
+    return LoopConfig(rate_hz=gains.rate_hz, d_filter_hz=gains.d_filter_hz, **extra)

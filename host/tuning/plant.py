@@ -10,7 +10,7 @@ import numpy as np
 
 from firmware.fixedpoint import DUTY_ONE
 from host.errors import HostError
-from host.tuning import discrete, engine, operating
+from host.tuning import discrete, engine, limits, operating
 
 RIDE_STEP = 0.05  # the ride's small step: 5 % of the operating point's speed
 
@@ -58,7 +58,7 @@ def dc_rpm(model: Model) -> float:
 
 
 def problem(model: Model, objective, setpoint_rpm, horizon_s, config, max_overshoot,
-             from_rpm=None, max_ms=1.7, ride: engine.Ride | None = None,
+             from_rpm=None, max_ms=limits.MAX_MS, ride: engine.Ride | None = None,
              plant_delay: int = 0) -> engine.Problem:
     """The tuning problem; the plant behind ``plant_delay`` periods of its own dead time."""
     if not (0 < config.duty_max_pct <= 100 and config.duty_slew_pct_per_s > 0):

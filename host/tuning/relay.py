@@ -10,7 +10,6 @@ import numpy as np
 from host.errors import HostError
 from host.tuning import discrete, engine, loopconfig, zn
 
-D_FILTER_HZ = 20  # the firmware's derivative filter (firmware.app Config.d_filter_hz)
 PREDICTION_HORIZON_S = 10.0
 
 
@@ -32,8 +31,8 @@ def predict(static_gain: float, ult: zn.Ultimate, row: zn.ZnGains, rate_hz: int,
     dt_s = 1.0 / rate_hz
     # the loop itself has one sample of delay and the hold's half sample
     extra = max(0, round((dead_s - 1.5 * dt_s) / dt_s))
-    config = loopconfig.LoopConfig(rate_hz=rate_hz, d_filter_hz=D_FILTER_HZ,
-                                   delay_samples=1 + extra)
+    # the firmware's D filter and duty limits (LoopConfig's defaults are firmware.app.Config's)
+    config = loopconfig.LoopConfig(rate_hz=rate_hz, delay_samples=1 + extra)
     problem = engine.Problem(discrete.discretise([static_gain], [tau_s, 1.0], rate_hz), config,
                              setpoint_rpm, PREDICTION_HORIZON_S)
     ev = engine.evaluate(problem, np.array([[row.kp, row.ki, row.kd]]))

@@ -8,7 +8,6 @@ import os
 
 import pytest
 
-from host.cli.push import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
 from host.files import gainsfile
 from tests.hosttools import gains, host, method_row, one_line_error, run
 from tests.peer import Peer
@@ -164,13 +163,6 @@ def test_junk_file_through_the_real_cli(tmp_path):
     one_line_error(host("push", "/dev/does-not-exist-42", str(path)), "not valid JSON")
 
 
-def test_margin_limits_are_the_tuners():
-    from host.tuning.engine import Constraints
-
-    assert (MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG) == (
-        Constraints().min_gain_margin_db, Constraints().min_phase_margin_deg)
-
-
 # ---- issue 11 item 2: a reset anywhere in the push is reported (the real firmware, emulated) ----
 
 Q23 = (20_000, 90_000, 300)
@@ -214,7 +206,7 @@ class ResetOn:
 def _sim_push(tmp_path, ftype, nth=1, boot_frame=True, save=True):
     from hil_sim.emulator import Emulator
     from host.board.link import Link
-    from host.cli.status import read_status
+    from host.board.state import read_status
 
     path = _file(tmp_path)
     with Emulator(seed=2, speed=4.0) as sim:
