@@ -14,52 +14,10 @@ import click
 
 from firmware import protocol_host as protocol
 from firmware.fixedpoint import gain_to_q23, q23_to_gain
-from firmware.pid import coefficients
 from host.board import link as linkmod
 from host.errors import HostError, NoAnswer, Refused
 from host.files import gainsfile
-from host.tuning.limits import MIN_GAIN_MARGIN_DB, MIN_PHASE_MARGIN_DEG
-
-
-def choose(gains: gainsfile.Gains, method: str | None) -> tuple[str, tuple[int, int, int]]:
-    """(method name, its q23 gains); the file's own q23 values for its chosen method."""
-    name = gains.method if method is None else method
-    if name not in gains.methods:
-        raise HostError(f"gains file has no method {name!r} (have: {', '.join(gains.methods)})")
-    if name == gains.method:
-        q23 = (gains.kp_q23, gains.ki_q23, gains.kd_q23)
-    else:
-        row = gains.methods[name]
-        q23 = tuple(gain_to_q23(row[k]) for k in ("kp", "ki", "kd"))
-    try:
-        coefficients(*q23, gains.rate_hz, gains.d_filter_hz)
-    except ValueError as exc:
-        raise HostError(f"method {name!r}: the firmware would refuse these gains: {exc}") from exc
-    return name, q23
-
-
-
-
-def margin_problems(row: dict) -> list[str]:
-    """Why the closed loop these gains were scored on is not safe enough ([] if it is).
-
-    Margins as `host.files.gainsfile.read` gives them: +inf (no crossover) passes, -inf (unstable)
-    and None (not recorded: null in gains.json) do not.
-    """
-    gm, pm = row.get("gain_margin_db"), row.get("phase_margin_deg")
-    missing = [name for name, v in (("gain", gm), ("phase", pm)) if v is None]
-    if missing:
-        return [f"no {' or '.join(missing)} margin recorded (null: not computed, or a file "
-                "from before infinite margins were written as \"inf\"/\"-inf\"; re-tune)"]
-    if gm <= 0 or pm <= 0:
-        return [f"the closed loop is unstable on the model (gain margin {gm:.1f} dB, "
-                f"phase margin {pm:.1f} deg)"]
-    problems = []
-    if gm < MIN_GAIN_MARGIN_DB:
-        problems.append(f"gain margin {gm:.1f} dB < {MIN_GAIN_MARGIN_DB:g} dB")
-    if pm < MIN_PHASE_MARGIN_DEG:
-        problems.append(f"phase margin {pm:.1f} deg < {MIN_PHASE_MARGIN_DEG:g} deg")
-    return problems
+from host.tuning.limits import margin_problems
 
 
 def _refuse_or_warn(problems: list[str], force: bool, what: str) -> None:
@@ -176,7 +134,7 @@ def command(port: str, gains_path: str, method: str | None, save: bool, force: b
     file's rate_hz.
     """
     gains = gainsfile.read(gains_path)
-    name, q23 = choose(gains, method)
+    name, q23 = gainsfile.choose(gains, method)
     what = f"{gains_path} (method {name})"
     row = dict(gains.methods[name])
     if model_path is not None:  # the margins of what is pushed, on the model it names

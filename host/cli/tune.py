@@ -41,18 +41,13 @@ def load_model(path: str) -> plant.Model:
 
 def predict(model_path: str, gains: gainsfile.Gains, q23: tuple[int, int, int],
             from_rpm: float, to_rpm: float, horizon_s: float) -> tuple[dict, dict]:
-    """(margins, step figures) of these q23 gains on the model, on the board's loop."""
-    from host.tuning import engine, loopconfig
+    """`host.board.trial.predict` on the model in ``model_path`` (push --model, trial --model)."""
+    from host.board import trial
 
-    model = load_model(model_path)
     try:
-        ev = engine.predict_step(model.num, model.den, loopconfig.from_gains(gains),
-                                 np.array(q23, float) / (1 << 23), from_rpm, to_rpm, horizon_s)
+        return trial.predict(load_model(model_path), gains, q23, from_rpm, to_rpm, horizon_s)
     except ValueError as exc:
         raise HostError(f"cannot predict the trial on {model_path}: {exc}") from exc
-    margins = {"gain_margin_db": float(ev.margins.gain_margin_db[0]),
-               "phase_margin_deg": float(ev.margins.phase_margin_deg[0])}
-    return margins, ev.metrics.row(0)
 
 
 def _check_gate(model: plant.Model, force: bool) -> None:

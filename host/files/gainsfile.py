@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 from firmware.app import Config as FirmwareConfig
 from firmware.app import duty_limits_q27
 from firmware.failsafe import Failsafe
-from firmware.fixedpoint import DUTY_ONE, GAIN_Q, RPM_MAX_Q4
+from firmware.fixedpoint import DUTY_ONE, GAIN_Q, RPM_MAX_Q4, gain_to_q23
 from firmware.pid import coefficients, filter_tf_us, period_us
 from host.errors import HostError
 from host.files.atomic import atomic_write_text
@@ -228,3 +228,20 @@ def _is_int(x) -> bool:
 
 def _is_number(x) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+
+
+def choose(gains: Gains, method: str | None) -> tuple[str, tuple[int, int, int]]:
+    """(method name, its q23 gains); the file's own q23 values for its chosen method."""
+    name = gains.method if method is None else method
+    if name not in gains.methods:
+        raise HostError(f"gains file has no method {name!r} (have: {', '.join(gains.methods)})")
+    if name == gains.method:
+        q23 = (gains.kp_q23, gains.ki_q23, gains.kd_q23)
+    else:
+        row = gains.methods[name]
+        q23 = tuple(gain_to_q23(row[k]) for k in ("kp", "ki", "kd"))
+    try:
+        coefficients(*q23, gains.rate_hz, gains.d_filter_hz)
+    except ValueError as exc:
+        raise HostError(f"method {name!r}: the firmware would refuse these gains: {exc}") from exc
+    return name, q23

@@ -1,0 +1,30 @@
+"""host.board.trial as a library (the CLI and the dashboard both drive it): no cli module under
+it, and its verdict against the prediction (the trial itself runs in tests/cli/test_trial.py)."""
+
+import math
+import subprocess
+import sys
+
+from host.board import trial
+from tests.hosttools import ROOT
+
+STEP = {"settling_time_s": 1.2, "itae": 0.010, "overshoot_percent": 4.0}
+
+
+def test_the_trial_engine_imports_no_command_module():
+    probe = ("import sys, host.board.trial\n"
+             "print(sorted(m for m in sys.modules if m.startswith('host.cli')))")
+    out = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True,
+                         text=True, check=True).stdout
+    assert out.strip() == "[]"
+
+
+def test_a_step_like_its_prediction_is_kept_and_one_past_the_tolerance_is_not():
+    assert trial.verdict(STEP, STEP) is None
+    limit = trial.TOLERANCE["itae_ratio"] * STEP["itae"] + trial.TOLERANCE["itae_floor_s2"]
+    slow = {**STEP, "itae": limit * 1.01}
+    assert "measured ITAE" in trial.verdict(slow, STEP)
+    over = {**STEP, "overshoot_percent": STEP["overshoot_percent"]
+            + trial.TOLERANCE["overshoot_points"] + 0.1}
+    assert "measured overshoot" in trial.verdict(over, STEP)
+    assert "did not settle" in trial.verdict({**STEP, "settling_time_s": math.inf}, STEP)
