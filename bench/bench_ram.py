@@ -35,8 +35,9 @@ RUN_WASM = ROOT / "tests" / "mp" / "run_wasm.mjs"
 STEPS = 40  # control periods: every command gets its reply, telemetry streams
 BISECT_STEP = 1024  # bytes: the resolution of the smallest heap
 MODULES = ("firmware", "firmware.fixedpoint", "firmware.ticks", "firmware.version",
-           "firmware.protocol", "firmware.hall", "firmware.pid", "firmware.failsafe",
-           "firmware.excite", "firmware.store", "firmware.app", "firmware.service")  # leaves first
+           "firmware.protocol", "firmware.hall", "firmware.pid", "firmware.config",
+           "firmware.failsafe", "firmware.excite", "firmware.store", "firmware.trial",
+           "firmware.app", "firmware.service")  # leaves first
 
 
 def frames() -> list[bytes]:

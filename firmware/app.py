@@ -1,4 +1,4 @@
-"""The board-independent firmware application: the control step, and the service it owns.
+"""The board-independent firmware application: the control step, and the main loop it owns.
 
     app = App(board, config=None)
     app.hall_edge(t_us, state)    # edge IRQ: allocation-free
@@ -6,30 +6,41 @@
     app.service(now_us)           # main loop: commands, replies, telemetry, gain saves
     app.liveness                  # +1 per control step (mod 2**30): the board feeds the WDT on it
 
-The control step runs, in this order: rpm update, the command the main loop
-handed over (if any), failsafes, the mode's duty, duty limits, the PWM, a
-telemetry frame into a preallocated ring, liveness.  The main loop never
-changes the control state itself: it checks a command whole, prepares it, and
-hands it to the next control step through a one-slot mailbox (a single store);
-that step applies it whole or refuses it, and the main loop then sends the ACK
-or NAK.  While the mailbox is full, no further frames are decoded.
+The control step runs, in this order: rpm update, the command the main loop handed over (if
+any), failsafes, the mode's duty, duty limits, the PWM, a telemetry frame into a preallocated
+ring, liveness.  The main loop never changes the control state itself: it checks a command
+whole, prepares it, and hands it to the next control step through a one-slot mailbox (a single
+store); that step applies it whole or refuses it, and the main loop then sends the ACK or NAK.
 
-This file is the control side: the state, the mailbox's taking side, the ring's
-writing side.  The main loop's side (`app.service`: the link, command checks,
-replies, the gain store) is `firmware/service.py`, a `Service` that App owns and
-that works on App's fields.  docs/firmware.md ("The application") describes the
-modes and failsafes.
+This file is the control side.  The main loop is `firmware/service.py`'s `Service`, which App
+builds and which has its own state (the link, the pending reply, the gain store); it reaches
+the control side only through this interface:
+
+    post(ftype, values)     the mailbox: `req` is the type until the step has taken it, then
+                            0, with `req_err` (0 or an error code), `req_field`, `req_out`
+    generator(ftype)        the Step, Prbs or Chirp a test command runs, to configure first
+    relay                   the Relay, to configure first, and its result
+    testing(), speed_held() whether a test runs; whether a nonzero speed is held
+    stream(mode, decim)     the telemetry stream's settings
+    send_telemetry(write)   the ring's reading side: write() each queued frame
+    svc_faults              the faults the main loop owns (store, watchdog), or'ed into faults()
+    quit                    set after T_REPL's ACK: the board's run loop returns
+
+and reads the control state (mode, rpm_q4, duty_q27, target_q4, conn_id, pid, fs, hall, trial,
+config, period_us, setpoint_max_q4, tx_dropped, faults()).  docs/firmware.md ("The application")
+describes the modes and failsafes.
 """
 
 import gc
 
 from firmware import protocol as p
+from firmware.config import Config, duty_limits_q27, ms_steps, per_step
 from firmware.excite import RELAY_RUNNING, Chirp, Prbs, Relay, Step
 from firmware.failsafe import BLOCKING, Failsafe
-from firmware.fixedpoint import DUTY_ONE, RPM_ONE, const, q27_to_u16
+from firmware.fixedpoint import DUTY_AMP_SHIFT, DUTY_ONE, RPM_ONE, const, q27_to_u16
 from firmware.hall import HallRpm
-from firmware.pid import Pid, period_us
-from firmware.protocol import FAULT_COMM_TIMEOUT, FAULT_ESTOP
+from firmware.pid import SP_SHIFT, Pid, period_us
+from firmware.protocol import FAULT_COMM_TIMEOUT, FAULT_ESTOP, stale_field
 from firmware.trial import R_HOST, R_STOPPED, TRIAL_RUNNING, Trial
 
 # Modes (the `mode` byte of status)
@@ -39,47 +50,7 @@ MODE_EXCITE = const(2)  # a step, PRBS or chirp (open loop on duty, or closed lo
 MODE_RELAY = const(3)  # the relay test around the setpoint
 MODE_ESTOP = const(4)  # emergency stop latched: duty 0 until clear_faults
 
-_SP_SHIFT = const(8)  # the comm-timeout ramp runs in rpm_q12
-DUTY_AMP_SHIFT = const(12)  # excitation amplitude duty x 2**15 -> duty_q27 (service.py too)
 _SLOT = const(22)  # bytes of a telemetry slot: the extended frame on the wire
-_MS_US = const(1000)
-
-
-class Config:
-    """Application settings; `Config(rate_hz=500, ...)` overrides the defaults below."""
-
-    rate_hz = 200
-    d_filter_hz = 20
-    slew_rpm_per_s = 0  # Pid setpoint slew (0: none, as the tuner's step tests assume)
-    pole_pairs = 23
-    hall_n_avg = 6
-    hall_timeout_us = 250_000
-    hall_min_edge_us = 100
-    duty_max_pct = 95  # output limit of the Pid and of every mode
-    duty_slew_pct_per_s = 1000  # 0 -> full duty in 100 ms at most; 0 itself is always at once
-    setpoint_max_rpm = 450  # setpoints (with excitation) above this are refused
-    overspeed_rpm = 500  # duty cut above this ...
-    overspeed_release_rpm = 450  # ... until the speed is back below this
-    stall_duty_pct = 20  # stall: rpm 0 for stall_ms while the duty is at least this
-    stall_ms = 1000
-    comm_timeout_ms = 2000  # host silence: a held setpoint ramps to 0, a test ends at once
-    comm_ramp_rpm_per_s = 100
-    trial_osc_ms = 3000  # a gain trial reverts on a limit cycle of 3 periods within this
-    relay_cycles = 10  # after the start transient: Pu to a tenth of a control period
-    relay_timeout_ms = 60_000  # the transient's 4 cycles and relay_cycles, at Pu up to ~4 s
-    relay_limit_rpm = 150  # relay aborted when |setpoint - rpm| exceeds this
-    test_max_s = 300  # a step, PRBS or chirp longer than this is refused (docs/safety.md)
-    telemetry_slots = 16  # power of two
-    # kp 0.002 duty/rpm, ki 0.0015 duty/(rpm s), kd 0: slow but stable on every plant here (gain
-    # margin >= 20 dB on the bench motor and on the paper's G(s), whose lightly damped poles
-    # made ki 0.004 oscillate); they hold a speed for `host excite`. Tuned gains replace them.
-    default_gains_q23 = (16777, 12583, 0)
-
-    def __init__(self, **overrides):
-        for name in overrides:
-            if not hasattr(Config, name):
-                raise ValueError("unknown config " + name)
-            setattr(self, name, overrides[name])
 
 
 def _boot_conn_id():
@@ -94,36 +65,12 @@ def _boot_conn_id():
         return 1
 
 
-def stale_field(ftype, values, conn_id):
-    """The index of the connection id if this command could start the motor and carries
-    another id than `conn_id` (a setpoint 0 is a stop, always allowed), else -1."""
-    if ftype not in p.CONN_COMMANDS:
-        return -1
-    last = len(values) - 1
-    if values[last] == conn_id or (ftype == p.T_SET_SETPOINT and values[0] <= 0):
-        return -1
-    return last
-
-
-def _per_step(per_s, unit, period):
-    """A rate per second in `unit`s -> per control step, rounded, at least 1."""
-    return max(1, (per_s * unit * period + 500_000) // 1_000_000)
-
-
-def duty_limits_q27(duty_max_pct, duty_slew_pct_per_s, rate_hz):
-    """(duty_max_q27, duty_slew_q27 per step): the output limit of the Pid and the failsafe,
-    and the failsafe's duty slew, as `App` runs them; the host's tuner simulates these."""
-    return (DUTY_ONE * duty_max_pct // 100,
-            _per_step(duty_slew_pct_per_s, DUTY_ONE // 100, period_us(rate_hz)))
-
-
 class App:
     def __init__(self, board, config=None):
         cfg = config if config is not None else Config()
         self.board = board
         self.config = cfg
-        self.period_us = period_us(cfg.rate_hz)
-        per = self.period_us
+        self.period_us = per = period_us(cfg.rate_hz)
         if cfg.telemetry_slots & (cfg.telemetry_slots - 1):
             raise ValueError("telemetry_slots must be a power of two")
         if not 0 < cfg.setpoint_max_rpm < cfg.overspeed_rpm:
@@ -137,21 +84,21 @@ class App:
         self.pid = Pid(cfg.rate_hz, cfg.d_filter_hz, cfg.slew_rpm_per_s, 0, duty_max)
         self.fs = Failsafe(per, duty_max, duty_slew,
                            cfg.overspeed_rpm * RPM_ONE, cfg.overspeed_release_rpm * RPM_ONE,
-                           DUTY_ONE * cfg.stall_duty_pct // 100, cfg.stall_ms * _MS_US // per,
-                           cfg.comm_timeout_ms * _MS_US // per)
-        self._setpoint_max_q4 = cfg.setpoint_max_rpm * RPM_ONE
-        self._ramp_q12 = _per_step(cfg.comm_ramp_rpm_per_s, RPM_ONE << _SP_SHIFT, per)
+                           DUTY_ONE * cfg.stall_duty_pct // 100, ms_steps(cfg.stall_ms, per),
+                           ms_steps(cfg.comm_timeout_ms, per))
+        self.setpoint_max_q4 = cfg.setpoint_max_rpm * RPM_ONE
+        self._ramp_q12 = per_step(cfg.comm_ramp_rpm_per_s, RPM_ONE << SP_SHIFT, per)
         self._step = Step()
         self._prbs = Prbs()
         self._chirp = Chirp()
-        self._relay = Relay()
-        self.trial = Trial(cfg.trial_osc_ms * _MS_US // per)
+        self.relay = Relay()
+        self.trial = Trial(ms_steps(cfg.trial_osc_ms, per))
         self._gen = self._step  # type: Step | Prbs | Chirp
         self._gen_duty = 1  # the running generator drives duty (1) or the setpoint (0)
         self._init_state()
         self._init_ring(cfg.telemetry_slots)
         gc.collect()  # the imports' garbage goes before service.py's code loads: a lower peak
-        from firmware.service import Service  # here: service.py imports this module's modes
+        from firmware.service import Service
 
         self._svc = Service(self)  # loads the gains
         self.decoder = self._svc.decoder
@@ -167,13 +114,13 @@ class App:
         self._ramp_sp_q12 = -1  # >= 0 while the comm-timeout ramp runs
         self._center = 0  # the operating point an excitation started from
         self._return_mode = MODE_IDLE
-        # the mailbox: written by the main loop (params first, _req last), cleared by the step
-        self._req = 0
+        # the mailbox: `post` writes it (values first, req last), the control step empties it
+        self.req = 0
         self._req_vals = ()  # type: tuple
-        self._req_result = 0
-        self._req_field = p.NO_FIELD
-        self._req_out = 0
-        self._svc_faults = 0  # faults the main loop owns (store, watchdog), or'ed into faults()
+        self.req_err = 0
+        self.req_field = p.NO_FIELD
+        self.req_out = 0
+        self.svc_faults = 0  # faults the main loop owns (store, watchdog), or'ed into faults()
         self.quit = 0  # set after T_REPL's ACK: the board's run loop returns
         self.conn_id = _boot_conn_id()  # ping reports it; changed whenever the motor rests
 
@@ -191,7 +138,49 @@ class App:
         self.tx_dropped = 0
 
     def faults(self):
-        return self.fs.faults | self._svc_faults
+        return self.fs.faults | self.svc_faults
+
+    # ---- main loop side: what Service calls ------------------------------------------
+
+    def service(self, now_us):
+        """One pass of the main loop: replies, commands, telemetry, gain saves (may allocate)."""
+        self._svc.poll(now_us)
+
+    def post(self, ftype, values):
+        """Hand a checked, prepared command to the next control step (one store, last)."""
+        self._req_vals = values
+        self.req_field = p.NO_FIELD
+        self.req = ftype
+
+    def generator(self, ftype):
+        """The generator a step, PRBS or chirp command runs: the main loop configures it."""
+        return self._step if ftype == p.T_STEP else self._prbs if ftype == p.T_PRBS else (
+            self._chirp)
+
+    def testing(self):
+        """1 while an excitation or the relay test runs."""
+        return 1 if self.mode == MODE_EXCITE or self.mode == MODE_RELAY else 0
+
+    def speed_held(self):
+        """1 while the loop holds a nonzero setpoint: an operating point for a trial or relay."""
+        return 1 if self.mode == MODE_SPEED and self.target_q4 > 0 else 0
+
+    def stream(self, mode, decim):
+        """Stream telemetry (protocol.STREAM_*) every `decim` control steps."""
+        self._decim = decim
+        self._decim_n = 0
+        self._stream = mode
+
+    def send_telemetry(self, write):
+        """write() each frame the control step queued, oldest first; returns how many."""
+        r = self._tr
+        n = 0
+        while r != self._tw:
+            write(memoryview(self._slots[r])[: self._slot_len[r]])
+            n += 1
+            r = (r + 1) & self._slot_mask
+            self._tr = r  # after the write: the step may fill the slot only from now on
+        return n
 
     # ---- IRQ side: allocation-free ----------------------------------------------------
 
@@ -201,9 +190,9 @@ class App:
     def control_step(self, now_us):
         rpm = self.hall.update(now_us)
         self.rpm_q4 = rpm
-        if self._req:
-            self._req_result = self._take(self._req, rpm)
-            self._req = 0
+        if self.req:
+            self.req_err = self._take(self.req, rpm)
+            self.req = 0
         fs = self.fs
         cut = fs.check(now_us, rpm, self.board.brake_pressed(), self.hall.fault)
         if cut:
@@ -252,7 +241,7 @@ class App:
                 return 0
             return self.pid.step(sp, rpm)
         if mode == MODE_RELAY:
-            r = self._relay
+            r = self.relay
             duty = r.step(rpm)
             if r.state != RELAY_RUNNING:
                 self._end_test()
@@ -276,7 +265,7 @@ class App:
             if s < 0:
                 s = 0
             self._ramp_sp_q12 = s
-            self.target_q4 = s >> _SP_SHIFT
+            self.target_q4 = s >> SP_SHIFT
         self.setpoint_q4 = self.target_q4
         if cut:
             self.pid.reset(rpm, 0)
@@ -295,7 +284,7 @@ class App:
         self._new_conn()
         if self.mode == MODE_SPEED:
             self._holding = 0  # ramp the host's setpoint down to 0
-            self._ramp_sp_q12 = self.target_q4 << _SP_SHIFT
+            self._ramp_sp_q12 = self.target_q4 << SP_SHIFT
         elif self.mode == MODE_EXCITE or self.mode == MODE_RELAY:
             self._idle()
 
@@ -346,7 +335,7 @@ class App:
             self.tx_dropped += 1
             return
         buf = self._slots[w]
-        faults = self.fs.faults | self._svc_faults
+        faults = self.fs.faults | self.svc_faults
         if self._stream == p.STREAM_EXT:
             pid = self.pid
             closed = self.mode == MODE_SPEED or (self.mode == MODE_EXCITE and not self._gen_duty)
@@ -369,7 +358,7 @@ class App:
             return 0
         if ftype == p.T_CLEAR_FAULTS:
             self.hall.clear_fault()
-            self._req_out = self.fs.clear(self.board.brake_pressed())
+            self.req_out = self.fs.clear(self.board.brake_pressed())
             if mode == MODE_ESTOP:
                 self._idle()
             return 0
@@ -389,7 +378,7 @@ class App:
         if mode == MODE_EXCITE or mode == MODE_RELAY:
             return p.E_BUSY
         if stale_field(ftype, v, self.conn_id) >= 0:
-            self._req_field = len(v) - 1
+            self.req_field = len(v) - 1
             return p.E_STALE  # the motor rested since the main loop checked it
         if ftype == p.T_SET_SETPOINT:
             self._set_setpoint(v[0], rpm)
@@ -414,10 +403,11 @@ class App:
         if ftype == p.T_RELAY:
             if mode != MODE_SPEED:
                 return p.E_OUT_OF_RANGE  # no operating point
-            self._relay.start(self.target_q4, rpm, self.duty_q27)
+            self.relay.start(self.target_q4, rpm, self.duty_q27)
             self.mode = MODE_RELAY
             return 0
         # step, prbs, chirp: the generator was configured by the main loop
+        self._gen = self.generator(ftype)
         self._gen_duty = 1 if v[0] == p.TARGET_DUTY else 0
         if self._gen_duty:
             self._center = self.duty_q27
@@ -439,13 +429,3 @@ class App:
         self._ramp_sp_q12 = -1
         self._holding = 1 if sp_q4 else 0
         self.fs.heard()
-
-    # ---- main loop: firmware/service.py ------------------------------------------------
-
-    def service(self, now_us):
-        """One pass of the main loop: replies, commands, telemetry, gain saves (may allocate)."""
-        self._svc.poll(now_us)
-
-    def relay_result(self):
-        """(Ku duty/rpm, Pu s) of the last relay test, or None."""
-        return self._relay.ultimate(self.period_us)

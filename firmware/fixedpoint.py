@@ -29,6 +29,8 @@ GAIN_Q = const(23)
 RPM_ONE = const(16)  # 1 rpm in rpm_q4
 DUTY_ONE = const(134217728)  # 1 << _DUTY_Q: full duty in duty_q27
 RPM_MAX_Q4 = const(32767)  # |rpm| < 2048 rpm: fits an int16 on the wire
+DUTY_AMP_SHIFT = const(12)  # an excitation's amplitude, duty x 2**15 -> duty_q27
+MS_US = const(1000)  # 1 ms in us
 
 # Documented gain ranges (physical units); the PID refuses gains outside them.
 KP_MAX = const(64)  # duty / rpm

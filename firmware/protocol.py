@@ -15,15 +15,7 @@ the Decoder works in one preallocated bytearray.
 import struct
 from array import array
 
-from firmware.fixedpoint import GAIN_Q, KD_MAX, KI_MAX, KP_MAX, RPM_MAX_Q4
-
-try:
-    from micropython import const
-except ImportError:  # CPython: const is the identity
-
-    def const(x):
-        return x
-
+from firmware.fixedpoint import GAIN_Q, KD_MAX, KI_MAX, KP_MAX, RPM_MAX_Q4, const
 
 VERSION = const(2)  # 2: commands that can start the motor carry the connection id
 MAX_FRAME = const(64)  # raw bytes, header to CRC; < 254 so COBS adds exactly one byte
@@ -100,6 +92,18 @@ TARGET_SETPOINT = const(1)  # amplitude in rpm_q4, closed loop, around the setpo
 # test's end), which ping reports; the board refuses a stale one (E_STALE), so an old frame
 # replayed after a stop cannot restart the motor (docs/safety.md, "Replayed frames").
 CONN_COMMANDS = (T_SET_SETPOINT, T_STEP, T_PRBS, T_CHIRP, T_RELAY)
+
+
+def stale_field(ftype, values, conn_id):
+    """The index of the connection id if this command could start the motor and carries
+    another id than `conn_id` (a setpoint 0 is a stop, always allowed), else -1."""
+    if ftype not in CONN_COMMANDS:
+        return -1
+    last = len(values) - 1
+    if values[last] == conn_id or (ftype == T_SET_SETPOINT and values[0] <= 0):
+        return -1
+    return last
+
 
 # type -> payload struct format ("" is an empty payload).  The field names are host-only
 # (firmware/protocol_host.py pairs them with these formats): the board needs the sizes alone.

@@ -7,25 +7,20 @@ One pass counts the uptime, sends the boot frame once, answers the command the c
 has just taken from the mailbox, decodes further frames (none while the mailbox is full),
 and sends the telemetry frames the control step queued in the ring.  A command is checked
 whole (the protocol's ranges, then this board's), prepared (generator coefficients), and
-either answered at once or posted to the mailbox with a single store (`app._req`, last).
-
-Service holds a reference to its App and reads and writes the App's fields directly: the
-two are one application's state split by who runs it (main loop or control step), so the
-control step keeps its plain attribute accesses and stays allocation-free, and no interface
-layer costs RAM or calls on the board.  The fields the main loop writes on App: the mailbox
-(`_req_vals`, `_req_field`, then `_req`), the stream settings, the ring's read index `_tr`,
-the prepared generator (`_gen`), `_svc_faults`, `quit`.
+either answered at once or posted to the mailbox (`app.post`).  Service keeps its own state
+(the link, the pending reply, the uptime, the gain store) and reaches the control side only
+through the interface firmware/app.py's docstring lists.
 """
 
 import gc
 import struct
 
 from firmware import protocol as p
-from firmware.app import DUTY_AMP_SHIFT, MODE_EXCITE, MODE_RELAY, MODE_SPEED, stale_field
+from firmware.config import ms_steps
 from firmware.failsafe import BLOCKING
-from firmware.fixedpoint import RPM_MAX_Q4, RPM_ONE, const
+from firmware.fixedpoint import DUTY_AMP_SHIFT, MS_US, RPM_MAX_Q4, RPM_ONE, const
 from firmware.pid import step_coefficients
-from firmware.protocol import FAULT_STORE, FAULT_WATCHDOG
+from firmware.protocol import FAULT_STORE, FAULT_WATCHDOG, stale_field
 from firmware.store import CORRUPT, LOADED, REFUSED, GainStore
 from firmware.ticks import ticks_diff
 from firmware.trial import TRIAL_RUNNING
@@ -33,7 +28,6 @@ from firmware.version import MAJOR, MINOR, PATCH
 
 _RETRY_US = const(2_000_000)  # a repeated (seq, type, payload) within this is a retry
 _RX_BUF = const(256)
-_MS_US = const(1000)
 
 
 class Service:
@@ -74,9 +68,9 @@ class Service:
         self.store_status = status
         # faults owned by the main loop, or'ed into what the control step reports: nothing
         # saved yet (a new board) runs the defaults and is no fault; an unreadable record is
-        app._svc_faults = FAULT_STORE if status >= CORRUPT else 0
+        app.svc_faults = FAULT_STORE if status >= CORRUPT else 0
         if getattr(self.board, "wdt_reset", 0):
-            app._svc_faults |= FAULT_WATCHDOG
+            app.svc_faults |= FAULT_WATCHDOG
 
     def poll(self, now_us):
         self._now_us = now_us
@@ -88,7 +82,7 @@ class Service:
                                1 if getattr(self.board, "wdt_reset", 0) else 0)
             self.board.write_serial(b"\x00" + p.encode(p.T_BOOT, 0, boot))
         pending = self._pending
-        if pending is not None and not self.app._req:
+        if pending is not None and not self.app.req:
             self._finish(pending)
         if self._pending is None:
             self._receive()
@@ -97,9 +91,9 @@ class Service:
     def _count_uptime(self, now_us):
         if self._svc_us is not None:
             self._up_us += ticks_diff(now_us, self._svc_us)
-            ms = self._up_us // _MS_US
+            ms = self._up_us // MS_US
             self.uptime_ms += ms
-            self._up_us -= ms * _MS_US
+            self._up_us -= ms * MS_US
         self._svc_us = now_us
 
     def _receive(self):
@@ -120,13 +114,7 @@ class Service:
         self._rx_pos = i
 
     def _send_telemetry(self):
-        app = self.app
-        r = app._tr
-        while r != app._tw:
-            self.board.write_serial(memoryview(app._slots[r])[: app._slot_len[r]])
-            self.frames_tx += 1
-            r = (r + 1) & app._slot_mask
-            app._tr = r
+        self.frames_tx += self.app.send_telemetry(self.board.write_serial)
 
     def _send(self, frame, ftype, seq, crc):
         self._last_key = (ftype, seq, crc)
@@ -166,11 +154,11 @@ class Service:
         app = self.app
         ftype, seq, crc = pending
         self._pending = None
-        err = app._req_result
+        err = app.req_err
         if err:
-            frame = p.pack_nak(ftype, seq, err, app._req_field)
+            frame = p.pack_nak(ftype, seq, err, app.req_field)
         elif ftype == p.T_CLEAR_FAULTS:
-            frame = p.pack_ack(ftype, seq, (app._req_out | self._clear_svc_faults(),))
+            frame = p.pack_ack(ftype, seq, (app.req_out | self._clear_svc_faults(),))
         else:
             frame = p.pack_ack(ftype, seq)
         self._send(frame, ftype, seq, crc)
@@ -179,14 +167,11 @@ class Service:
 
     def _clear_svc_faults(self):
         app = self.app
-        app._svc_faults &= FAULT_STORE  # the store flag stays until a good save
-        return app._svc_faults
+        app.svc_faults &= FAULT_STORE  # the store flag stays until a good save
+        return app.svc_faults
 
     def _post(self, ftype, values):
-        app = self.app
-        app._req_vals = values
-        app._req_field = p.NO_FIELD
-        app._req = ftype  # last: the control step acts on it from here on
+        self.app.post(ftype, values)
         return -1, None
 
     def _command(self, ftype, seq, values):
@@ -204,7 +189,7 @@ class Service:
         if ftype == p.T_COUNTERS:
             return -1, p.pack_ack(ftype, seq, self._counters())
         if ftype == p.T_RELAY_RESULT:  # the last relay test's sums (state: running, done, ...)
-            return -1, p.pack_ack(ftype, seq, app._relay.result())
+            return -1, p.pack_ack(ftype, seq, app.relay.result())
         if ftype == p.T_SET_GAINS:
             if app.trial.state == TRIAL_RUNNING:  # the trial's fallback would be lost
                 return -1, p.pack_nak(ftype, seq, p.E_BUSY)
@@ -214,9 +199,7 @@ class Service:
         if ftype == p.T_SAVE_GAINS:
             return -1, self._save(ftype, seq, values)
         if ftype == p.T_STREAM:
-            app._decim = values[1]
-            app._decim_n = 0
-            app._stream = values[0]
+            app.stream(values[0], values[1])
             return -1, p.pack_ack(ftype, seq)
         refuse = 0 if ftype == p.T_SET_SETPOINT and values[0] == 0 else self._refuse(ftype)
         if refuse:  # the state forbids it: say so before checking its values against the state
@@ -225,7 +208,7 @@ class Service:
         if stale >= 0:  # made before the motor last came to rest: a replay, or a late copy
             return -1, p.pack_nak(ftype, seq, p.E_STALE, stale)
         if ftype == p.T_SET_SETPOINT:
-            if not 0 <= values[0] <= app._setpoint_max_q4:
+            if not 0 <= values[0] <= app.setpoint_max_q4:
                 return 0, None
         elif _is_test(ftype):
             bad = self._configure(ftype, values)
@@ -242,7 +225,7 @@ class Service:
     def _prepare_trial(self, values):
         """The trial's and the fallback's coefficients, made here where allocating is fine."""
         app = self.app
-        if app.mode != MODE_SPEED or app.target_q4 <= 0:
+        if not app.speed_held():
             return p.NO_FIELD, None  # no speed held to try the gains at: set a setpoint first
         cfg = app.config
         try:
@@ -264,7 +247,7 @@ class Service:
         app = self.app
         if app.fs.faults & BLOCKING:
             return p.E_FAULT_ACTIVE
-        if app.mode == MODE_EXCITE or app.mode == MODE_RELAY:
+        if app.testing():
             return p.E_BUSY
         if ftype != p.T_SET_SETPOINT and app.trial.state == TRIAL_RUNNING:
             return p.E_BUSY  # the trial's verdict first
@@ -294,12 +277,12 @@ class Service:
             self.store.save(kp, ki, kd)
         except OSError:
             return p.pack_nak(ftype, seq, p.E_STORE_FAILED)
-        app._svc_faults &= ~FAULT_STORE
+        app.svc_faults &= ~FAULT_STORE
         self.store_status = LOADED
         return p.pack_ack(ftype, seq)
 
     def _steps(self, duration_ms):
-        return duration_ms * _MS_US // self.app.period_us
+        return ms_steps(duration_ms, self.app.period_us)
 
     def _configure(self, ftype, values):
         """Prepare the generator for a step/prbs/chirp (none runs); the bad field, or -1."""
@@ -307,29 +290,26 @@ class Service:
             return 1
         app = self.app
         amp = values[1]
-        cap = self._steps(app.config.test_max_s * _MS_US)
+        cap = self._steps(app.config.test_max_s * MS_US)
         if ftype == p.T_STEP:
             n = self._steps(values[2])
             if n > cap:
                 return 2
-            app._step.configure(amp, n)
-            app._gen = app._step
+            app.generator(ftype).configure(amp, n)
         elif ftype == p.T_PRBS:
             if (1 << values[2]) - 1 > cap:
                 return 2  # even one step a bit is too long: the order
             if ((1 << values[2]) - 1) * values[4] > cap:
                 return 4
-            app._prbs.configure(amp, values[2], values[3], values[4])
-            app._gen = app._prbs
+            app.generator(ftype).configure(amp, values[2], values[3], values[4])
         else:
             n = max(1, self._steps(values[4]))
             if n > cap:
                 return 4
             try:
-                app._chirp.configure(amp, values[2], values[3], n, app.period_us)
+                app.generator(ftype).configure(amp, values[2], values[3], n, app.period_us)
             except ValueError as exc:
                 return 3 if "f1" in exc.args[0] else 2
-            app._gen = app._chirp
         return -1
 
     def _within(self, target, amp, one_sided):
@@ -340,7 +320,7 @@ class Service:
         """
         app = self.app
         if target == p.TARGET_SETPOINT:
-            center, hi = app.target_q4, app._setpoint_max_q4
+            center, hi = app.target_q4, app.setpoint_max_q4
         else:
             center, hi = app.duty_q27, app.fs.duty_max_q27
             amp <<= DUTY_AMP_SHIFT
@@ -351,7 +331,7 @@ class Service:
     def _configure_relay(self, values):
         app = self.app
         amp_q27 = values[0] << DUTY_AMP_SHIFT
-        if app.mode != MODE_SPEED or app.target_q4 <= 0:
+        if not app.speed_held():
             return p.NO_FIELD  # no operating point to oscillate around: set a setpoint first
         if app.duty_q27 - amp_q27 < 0 or app.duty_q27 + amp_q27 > app.fs.duty_max_q27:
             return 0  # the relay would clip: Ku from a clipped relay is wrong
@@ -359,7 +339,7 @@ class Service:
         limit_q4 = cfg.relay_limit_rpm * RPM_ONE
         if values[1] >= limit_q4:
             return 1
-        app._relay.configure(amp_q27, values[1], cfg.relay_cycles,
+        app.relay.configure(amp_q27, values[1], cfg.relay_cycles,
                              self._steps(cfg.relay_timeout_ms), limit_q4,
                              min(RPM_MAX_Q4, cfg.overspeed_rpm * RPM_ONE))
         return -1
@@ -382,7 +362,7 @@ class Service:
     def _config(self):
         c = self.app.config
         return (c.rate_hz, c.d_filter_hz, c.slew_rpm_per_s, c.pole_pairs, c.hall_n_avg,
-                c.hall_timeout_us // _MS_US, c.duty_max_pct, c.duty_slew_pct_per_s,
+                c.hall_timeout_us // MS_US, c.duty_max_pct, c.duty_slew_pct_per_s,
                 c.setpoint_max_rpm, c.overspeed_rpm, c.overspeed_release_rpm, c.stall_duty_pct,
                 c.stall_ms, c.comm_timeout_ms, c.comm_ramp_rpm_per_s, c.relay_cycles,
                 c.relay_timeout_ms, c.relay_limit_rpm)

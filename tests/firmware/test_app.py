@@ -648,15 +648,14 @@ def test_relay_test_oscillates_and_measures():
         # the loop takes over from the operating point's duty, not from the last relay edge
         rig.step(2)  # the duty slews back from the edge at 5 % a step
         assert abs(rig.app.duty_q27 - bias) < (3277 << 12) // 4, (rig.app.duty_q27, bias)
-        relay = rig.app._relay
+        relay = rig.app.relay
         assert relay.state == RELAY_DONE and relay.cycles_done == 3
-        ku, pu_s = rig.app.relay_result()
+        ku, pu_s = relay_ultimate(relay.result(), rig.app.period_us)
         # hall averaging delays the measurement: a finite oscillation with Ku of order 4d/(pi a)
         assert 0.001 < ku < 1 and 0.02 < pu_s < 2, (ku, pu_s)
         # the same measurement over the wire, raw: the host computes the board's Ku from it
         reply = rig.ok(p.T_RELAY_RESULT)
         assert reply == relay.result() and reply[:4] == (RELAY_DONE, 3, 3277, RPM_ONE)
-        assert relay_ultimate(reply, rig.app.period_us) == (ku, pu_s)
     finally:
         _done(rig)
 
