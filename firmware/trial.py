@@ -45,6 +45,23 @@ _CROSSINGS = const(6)  # three periods of a limit cycle
 _GROWTHS = const(3)
 _FLIPS = const(4)
 
+# The supervisor's private state: one int array (one name on the board instead of one per
+# field), indexed by these.
+_WINDOW = const(0)  # the trial's length in control steps
+_BAND = const(1)  # the noise band of the error, rpm_q4
+_LIMIT = const(2)  # the error limit, rpm_q4
+_FAULTS = const(3)  # the fault flags raised before the trial
+_SIDE = const(4)  # the sign of the error's present half-cycle (0: none yet)
+_PEAK = const(5)  # |error| peak of the present half-cycle
+_PREV_PEAK = const(6)  # ... and of the one before
+_GROW = const(7)  # half-cycle peaks in a row, each 1/8 above the one before
+_N_CROSS = const(8)  # sign changes counted
+_SAT = const(9)  # the side the duty last saturated at: 1 limit, -1 zero, 0 none yet
+_N_FLIPS = const(10)  # saturation flips counted
+_CROSS = const(11)  # ring of the steps of the last _CROSSINGS sign changes
+_FLIP = const(17)  # _CROSS + _CROSSINGS: ring of the steps of the last _FLIPS flips
+_N_STATE = const(21)  # _FLIP + _FLIPS
+
 
 class Trial:
     """See the module docstring.  ``osc_steps``: the span in control steps that the
@@ -54,30 +71,13 @@ class Trial:
         if not 1 <= osc_steps <= 0x3FFFFFFF:
             raise ValueError("osc_steps must be 1..2**30-1")
         self.osc_steps = osc_steps
-        self._cross = array("i", [0] * _CROSSINGS)
-        self._flips = array("i", [0] * _FLIPS)
+        self._s = array("i", [0] * _N_STATE)
         self.state = TRIAL_NONE
         self.reason = R_NONE
         self.fallback = None  # the running gains' coefficients, restored on a revert
         self.duty_q27 = 0  # the duty that held the speed when the trial began
         self.steps = 0  # control steps the last trial ran
         self.peak_q4 = 0  # the largest |error| seen during it
-        self._reset(0, 0, 0, 0)
-
-    def _reset(self, window, band_q4, limit_q4, faults):
-        self._window = window
-        self._band = band_q4
-        self._limit = limit_q4
-        self._faults = faults
-        self._side = 0
-        self._peak = 0
-        self._prev_peak = 0
-        self._grow = 0
-        self._n_cross = 0
-        self._sat = 0
-        self._n_flips = 0
-        self.steps = 0
-        self.peak_q4 = 0
 
     # -- from the control step (the application's mailbox), allocation-free --
 
@@ -86,7 +86,15 @@ class Trial:
         ``duty_q27`` held the speed before it: a misbehaving trial restarts from there."""
         self.fallback = fallback
         self.duty_q27 = duty_q27
-        self._reset(window_steps, band_q4, limit_q4, faults)
+        s = self._s
+        for i in range(_N_STATE):
+            s[i] = 0
+        s[_WINDOW] = window_steps
+        s[_BAND] = band_q4
+        s[_LIMIT] = limit_q4
+        s[_FAULTS] = faults
+        self.steps = 0
+        self.peak_q4 = 0
         self.reason = R_NONE
         self.state = TRIAL_RUNNING
 
@@ -111,53 +119,53 @@ class Trial:
         """One step of a running trial: the reason to revert now, or R_NONE."""
         if self.state != TRIAL_RUNNING:
             return R_NONE
+        s = self._s
         n = self.steps + 1
         self.steps = n
         a = e_q4 if e_q4 >= 0 else -e_q4
         if a > self.peak_q4:
             self.peak_q4 = a
-        if faults & ~self._faults:
+        if faults & ~s[_FAULTS]:
             return R_FAULT
         if comm_lost:
             return R_SILENCE
-        if a > self._limit:
+        if a > s[_LIMIT]:
             return R_EXCURSION
-        if a > self._band:
+        if a > s[_BAND]:
             side = 1 if e_q4 > 0 else -1
-            if side != self._side:
-                if self._side:  # a half-cycle ends: count the crossing, compare its peak
-                    if _recent(self._cross, self._n_cross, n, self.osc_steps):
+            if side != s[_SIDE]:
+                if s[_SIDE]:  # a half-cycle ends: count the crossing, compare its peak
+                    if _recent(s, _CROSS, _CROSSINGS, s[_N_CROSS], n, self.osc_steps):
                         return R_OSCILLATION
-                    self._n_cross += 1
-                    peak = self._peak
-                    if self._prev_peak and peak * 8 > self._prev_peak * 9:
-                        self._grow += 1
-                        if self._grow >= _GROWTHS:
+                    s[_N_CROSS] += 1
+                    peak = s[_PEAK]
+                    if s[_PREV_PEAK] and peak * 8 > s[_PREV_PEAK] * 9:
+                        s[_GROW] += 1
+                        if s[_GROW] >= _GROWTHS:
                             return R_GROWING
                     else:
-                        self._grow = 0
-                    self._prev_peak = peak
-                self._side = side
-                self._peak = a
-            elif a > self._peak:
-                self._peak = a
+                        s[_GROW] = 0
+                    s[_PREV_PEAK] = peak
+                s[_SIDE] = side
+                s[_PEAK] = a
+            elif a > s[_PEAK]:
+                s[_PEAK] = a
         sat = 1 if duty_q27 >= duty_max_q27 else -1 if duty_q27 <= 0 else 0
-        if sat and sat != self._sat:
-            if self._sat:
-                if _recent(self._flips, self._n_flips, n, self.osc_steps):
+        if sat and sat != s[_SAT]:
+            if s[_SAT]:
+                if _recent(s, _FLIP, _FLIPS, s[_N_FLIPS], n, self.osc_steps):
                     return R_CHATTER
-                self._n_flips += 1
-            self._sat = sat
-        if n >= self._window:
+                s[_N_FLIPS] += 1
+            s[_SAT] = sat
+        if n >= s[_WINDOW]:
             return R_TIMEOUT
         return R_NONE
 
 
-def _recent(ring, count, n, span):
-    """Store event ``count`` (at step ``n``) in ``ring``; 1 if the ring now holds len(ring)
-    events, the oldest within ``span`` steps of ``n``."""
-    size = len(ring)
-    ring[count % size] = n
+def _recent(s, at, size, count, n, span):
+    """Store event ``count`` (at step ``n``) in the ring of ``size`` at ``s[at:]``; 1 if the
+    ring now holds ``size`` events, the oldest within ``span`` steps of ``n``."""
+    s[at + count % size] = n
     if count + 1 < size:
         return 0
-    return 1 if n - ring[(count + 1) % size] <= span else 0
+    return 1 if n - s[at + (count + 1) % size] <= span else 0
