@@ -4,7 +4,7 @@ A frame on the wire is COBS(raw) + 0x00.  raw = header, seq, payload, CRC-16:
 
     header   1 byte   version (bits 7..5) | message type (bits 4..0)
     seq      1 byte   telemetry: the board's frame counter; command and reply: the host's
-    payload  0..MAX_PAYLOAD bytes, little-endian, layout fixed per type (FORMATS)
+    payload  0..60 bytes, little-endian, layout fixed per type (REQUEST, REPLY, MESSAGE)
     crc      2 bytes  CRC-16/CCITT-FALSE of header..payload, big-endian
 
 docs/protocol.md has every layout, the error codes, the rate table and the loss counting.
@@ -19,10 +19,8 @@ from firmware.fixedpoint import GAIN_Q, KD_MAX, KI_MAX, KP_MAX, RPM_MAX_Q4, cons
 
 VERSION = const(2)  # 2: commands that can start the motor carry the connection id
 MAX_FRAME = const(64)  # raw bytes, header to CRC; < 254 so COBS adds exactly one byte
-MAX_PAYLOAD = const(60)  # MAX_FRAME - header - seq - crc
-MAX_WIRE = const(66)  # MAX_FRAME + COBS byte + delimiter
-TELEM_WIRE = const(14)  # wire bytes of one basic telemetry frame
-TELEM_EXT_WIRE = const(22)
+_MAX_PAYLOAD = const(60)  # MAX_FRAME - header - seq - crc
+TELEM_EXT_WIRE = const(22)  # wire bytes of one extended telemetry frame
 
 # Message types (5 bits).  Commands, host -> board:
 T_PING = const(0x01)
@@ -42,10 +40,10 @@ T_CLEAR_FAULTS = const(0x0E)
 T_REPL = const(0x0F)  # leave the control loop, motor stopped, and give the REPL back
 T_RELAY_RESULT = const(0x19)  # the relay test's own measurement (firmware.excite.Relay.result)
 # Board -> host:
-T_ACK = const(0x10)  # payload: command type, then the command's reply fields
-T_NAK = const(0x11)  # payload: command type, error code, index of the bad field (0xFF: none)
-T_TELEM = const(0x12)
-T_TELEM_EXT = const(0x13)
+_T_ACK = const(0x10)  # payload: command type, then the command's reply fields
+_T_NAK = const(0x11)  # payload: command type, error code, index of the bad field (0xFF: none)
+_T_TELEM = const(0x12)
+_T_TELEM_EXT = const(0x13)
 T_BOOT = const(0x14)  # sent once after reset: the host sees a board reset at once
 T_CONFIG = const(0x15)  # the board's limits and failsafe settings (backup, errors in rpm)
 T_COUNTERS = const(0x16)  # what the failsafes and the hall estimator counted
@@ -53,10 +51,10 @@ T_TRIAL = const(0x17)  # run untried gains under the board's supervisor; reverte
 T_KEEP = const(0x18)  # the host's verdict on the running trial: 1 keep, 0 revert now
 
 # Error codes in a NAK (and the reason a Decoder gives its on_bad callback).
-E_BAD_CRC = const(1)
-E_BAD_LENGTH = const(2)  # COBS broken, too short, too long, or wrong payload size for the type
-E_UNKNOWN_TYPE = const(3)
-E_WRONG_VERSION = const(4)
+_E_BAD_CRC = const(1)
+_E_BAD_LENGTH = const(2)  # COBS broken, too short, too long, or wrong payload size for the type
+_E_UNKNOWN_TYPE = const(3)
+_E_WRONG_VERSION = const(4)
 E_OUT_OF_RANGE = const(5)
 E_BUSY = const(6)  # an excitation or relay test is running: stop it first
 E_FAULT_ACTIVE = const(7)  # a latched fault (emergency stop, ...) forbids it; clear faults first
@@ -69,11 +67,11 @@ E_GAINS_DIFFER = const(13)  # save_gains names other gains than the board runs (
 NO_FIELD = const(0xFF)
 
 # Fault flags (16 bits in status and extended telemetry).  Basic telemetry carries bits 0..2 as
-# they are and sets bit 3 (FAULT_OTHER) if any of bits 3..15 is set.
+# they are and sets bit 3 (_FAULT_OTHER) if any of bits 3..15 is set.
 FAULT_ESTOP = const(0x0001)  # emergency stop latched
 FAULT_HALL = const(0x0002)  # invalid hall state or sensor timeout while driven
 FAULT_BRAKE = const(0x0004)  # brake lever pulled: duty forced to 0
-FAULT_OTHER = const(0x0008)  # basic telemetry only: see status
+_FAULT_OTHER = const(0x0008)  # basic telemetry only: see status
 FAULT_OVERRUN = const(0x0008)  # a control step missed its period
 FAULT_COMM_TIMEOUT = const(0x0010)  # no command within the failsafe time while driving
 FAULT_OVERSPEED = const(0x0020)
@@ -81,8 +79,7 @@ FAULT_WATCHDOG = const(0x0040)  # the last reset was by the watchdog
 FAULT_STORE = const(0x0080)  # stored gains unreadable: defaults in use
 
 # Stream modes and excitation targets
-STREAM_OFF = const(0)
-STREAM_BASIC = const(1)
+STREAM_OFF = const(0)  # 1 is basic telemetry: the board sends it unless the mode is STREAM_EXT
 STREAM_EXT = const(2)
 TARGET_DUTY = const(0)  # amplitude in duty x 2**15, open loop, around the duty at start
 TARGET_SETPOINT = const(1)  # amplitude in rpm_q4, closed loop, around the setpoint
@@ -141,9 +138,9 @@ REPLY = {
 }
 # board -> host messages other than ACK
 MESSAGE = {
-    T_NAK: "<BBB",
-    T_TELEM: "<HhhH",
-    T_TELEM_EXT: "<HhhHHhhh",
+    _T_NAK: "<BBB",
+    _T_TELEM: "<HhhH",
+    _T_TELEM_EXT: "<HhhHHhhh",
     T_BOOT: "<BBBHB",
 }
 
@@ -176,8 +173,8 @@ def _sizes():
         _MIN_LEN[t] = _MAX_LEN[t] = struct.calcsize(REQUEST[t])
     for t in MESSAGE:
         _MIN_LEN[t] = _MAX_LEN[t] = struct.calcsize(MESSAGE[t])
-    _MIN_LEN[T_ACK] = 1
-    _MAX_LEN[T_ACK] = 1 + max(struct.calcsize(r) for r in REPLY.values())
+    _MIN_LEN[_T_ACK] = 1
+    _MAX_LEN[_T_ACK] = 1 + max(struct.calcsize(r) for r in REPLY.values())
 
 
 _sizes()
@@ -265,7 +262,7 @@ def encode_into(buf, ftype, seq, payload, n_payload):
 
 def encode(ftype, seq, payload=b""):
     """One frame as wire bytes, delimiter included (allocates: for commands and replies)."""
-    if len(payload) > MAX_PAYLOAD:
+    if len(payload) > _MAX_PAYLOAD:
         raise ValueError("payload too long")
     buf = bytearray(len(payload) + 6)
     return bytes(buf[: encode_into(buf, ftype, seq, payload, len(payload))])
@@ -297,7 +294,7 @@ def duty_u12(duty_q27):
 def fault_nibble(faults):
     """The 4 fault bits basic telemetry carries: bits 0..2, and bit 3 for any higher bit."""
     if faults & 0xFFF8:
-        return (faults & 7) | FAULT_OTHER
+        return (faults & 7) | _FAULT_OTHER
     return faults & 7
 
 
@@ -311,15 +308,15 @@ def _put_telem(buf, ftype, seq, t_us, setpoint_q4, rpm_q4, duty_q27, faults):
 
 
 def encode_telemetry_into(buf, seq, t_us, setpoint_q4, rpm_q4, duty_q27, faults):
-    """A basic telemetry frame into buf (>= TELEM_WIRE bytes), allocation-free; returns 14."""
-    _put_telem(buf, T_TELEM, seq, t_us, setpoint_q4, rpm_q4, duty_q27, faults)
+    """A basic telemetry frame into buf (>= 14 bytes), allocation-free; returns 14."""
+    _put_telem(buf, _T_TELEM, seq, t_us, setpoint_q4, rpm_q4, duty_q27, faults)
     return _finish(buf, 8)
 
 
 def encode_telemetry_ext_into(buf, seq, t_us, setpoint_q4, rpm_q4, duty_q27, faults,
                               p_q27, i_q27, d_q27):
     """Telemetry with the full fault mask and the PID components (duty x 2**12, saturated)."""
-    _put_telem(buf, T_TELEM_EXT, seq, t_us, setpoint_q4, rpm_q4, duty_q27, faults)
+    _put_telem(buf, _T_TELEM_EXT, seq, t_us, setpoint_q4, rpm_q4, duty_q27, faults)
     _put16(buf, 11, faults)
     _put16(buf, 13, _sat16(p_q27 >> 15))
     _put16(buf, 15, _sat16(i_q27 >> 15))
@@ -330,11 +327,11 @@ def encode_telemetry_ext_into(buf, seq, t_us, setpoint_q4, rpm_q4, duty_q27, fau
 def pack_ack(command, seq, values=()):
     fmt = REPLY[command] if command in REPLY else ""
     reply = struct.pack(fmt, *values) if fmt else b""
-    return encode(T_ACK, seq, bytes((command,)) + reply)
+    return encode(_T_ACK, seq, bytes((command,)) + reply)
 
 
 def pack_nak(command, seq, error, field=NO_FIELD):
-    return encode(T_NAK, seq, bytes((command & 0xFF, error, field)))
+    return encode(_T_NAK, seq, bytes((command & 0xFF, error, field)))
 
 
 # ---- Decoding ----
@@ -408,13 +405,13 @@ class Decoder:
         self.n = 0
         if self.overflow:
             self.overflow = False
-            self._bad(E_BAD_LENGTH, -1, -1)
+            self._bad(_E_BAD_LENGTH, -1, -1)
             return
         if n == 0:
             return
         n = cobs_decode_into(self.buf, n)
         if n < 4:
-            self._bad(E_BAD_LENGTH, -1, -1)
+            self._bad(_E_BAD_LENGTH, -1, -1)
             return
         self._frame(n)
 
@@ -422,23 +419,23 @@ class Decoder:
         buf = self.buf
         ftype = buf[0] & 0x1F
         if crc16(buf, 0, n - 2) != (buf[n - 2] << 8) | buf[n - 1]:
-            self._bad(E_BAD_CRC, ftype, buf[1])
+            self._bad(_E_BAD_CRC, ftype, buf[1])
         elif buf[0] >> 5 != VERSION:
-            self._bad(E_WRONG_VERSION, ftype, buf[1])
+            self._bad(_E_WRONG_VERSION, ftype, buf[1])
         elif _MIN_LEN[ftype] == 0xFF:
-            self._bad(E_UNKNOWN_TYPE, ftype, buf[1])
+            self._bad(_E_UNKNOWN_TYPE, ftype, buf[1])
         elif n - 4 < _MIN_LEN[ftype] or n - 4 > _MAX_LEN[ftype]:
-            self._bad(E_BAD_LENGTH, ftype, buf[1])
+            self._bad(_E_BAD_LENGTH, ftype, buf[1])
         else:
             self.frames_ok += 1
             self.on_frame(ftype, buf[1], self.view[2 : n - 2])
 
     def _bad(self, error, ftype, seq):
-        if error == E_BAD_CRC:
+        if error == _E_BAD_CRC:
             self.bad_crc += 1
-        elif error == E_BAD_LENGTH:
+        elif error == _E_BAD_LENGTH:
             self.bad_length += 1
-        elif error == E_UNKNOWN_TYPE:
+        elif error == _E_UNKNOWN_TYPE:
             self.unknown_type += 1
         else:
             self.wrong_version += 1

@@ -13,8 +13,6 @@ import struct
 
 from firmware.protocol import *  # noqa: F403  (re-exported: one import for the host)
 from firmware.protocol import (
-    E_BAD_CRC,
-    E_BAD_LENGTH,
     E_BUSY,
     E_FAULT_ACTIVE,
     E_GAINS_DIFFER,
@@ -24,10 +22,8 @@ from firmware.protocol import (
     E_RUNNING,
     E_STALE,
     E_STORE_FAILED,
-    E_UNKNOWN_TYPE,
-    E_WRONG_VERSION,
+    MAX_FRAME,
     RANGES,
-    T_ACK,
     T_BOOT,
     T_CHIRP,
     T_CLEAR_FAULTS,
@@ -36,7 +32,6 @@ from firmware.protocol import (
     T_ESTOP,
     T_GET_GAINS,
     T_KEEP,
-    T_NAK,
     T_PING,
     T_PRBS,
     T_RELAY,
@@ -49,8 +44,6 @@ from firmware.protocol import (
     T_STEP,
     T_STOP,
     T_STREAM,
-    T_TELEM,
-    T_TELEM_EXT,
     T_TRIAL,
     check_fields,
     cobs_decode_into,
@@ -60,6 +53,24 @@ from firmware.protocol import (
 from firmware.protocol import MESSAGE as _BOARD_MESSAGE
 from firmware.protocol import REPLY as _BOARD_REPLY
 from firmware.protocol import REQUEST as _BOARD_REQUEST
+
+# Wire values the board keeps as private constants (`_T_ACK = const(0x10)` in firmware/protocol.py:
+# inlined by its compiler, no name in its heap), and the values only the host uses, named here.
+# The shared vectors (tests/vectors/protocol.json), which both sides pass, and
+# tests/test_board_codes.py hold each equal to the board's.
+T_ACK = 0x10
+T_NAK = 0x11
+T_TELEM = 0x12
+T_TELEM_EXT = 0x13
+E_BAD_CRC = 1
+E_BAD_LENGTH = 2  # COBS broken, too short, too long, or wrong payload size for the type
+E_UNKNOWN_TYPE = 3
+E_WRONG_VERSION = 4
+FAULT_OTHER = 0x0008  # basic telemetry only: any of the fault bits 3..15 (see status)
+STREAM_BASIC = 1
+MAX_PAYLOAD = MAX_FRAME - 4  # header, seq, CRC
+MAX_WIRE = MAX_FRAME + 2  # the COBS byte and the delimiter
+TELEM_WIRE = 14  # wire bytes of one basic telemetry frame
 
 
 def cobs_encode(data):

@@ -27,6 +27,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from firmware import protocol as p
+from firmware import protocol_host as h
 
 N_FRAMES_CI = 20_000
 
@@ -111,5 +112,5 @@ def test_the_oracles_sizes_from_the_docs_agree_with_the_firmwares_formats():
     assert sizes(p.MESSAGE) == MESSAGE_BYTES
     decoder = {t: (p._MIN_LEN[t], p._MAX_LEN[t]) for t in range(32) if p._MIN_LEN[t] != 0xFF}
     assert decoder == SIZES  # what the decoder enforces, ACK's range included
-    assert p.TELEM_WIRE == 2 + MESSAGE_BYTES[p.T_TELEM] + 2 + 2  # header, CRC, COBS, delimiter
-    assert p.TELEM_EXT_WIRE == 2 + MESSAGE_BYTES[p.T_TELEM_EXT] + 2 + 2
+    assert h.TELEM_WIRE == 2 + MESSAGE_BYTES[h.T_TELEM] + 2 + 2  # header, CRC, COBS, delimiter
+    assert p.TELEM_EXT_WIRE == 2 + MESSAGE_BYTES[h.T_TELEM_EXT] + 2 + 2

@@ -8,7 +8,7 @@ import time
 
 import pytest
 
-from firmware import protocol as p
+from firmware import protocol_host as p
 from host.errors import HostError, NoAnswer
 from host.link import Link
 from tests.fakeport import BANNER, FakePort, ack, board, micropython_repl

@@ -13,7 +13,7 @@ Uncaught exceptions end the run with a traceback, which the caller reports.
 import os
 import sys
 
-from firmware import protocol as p
+from firmware import protocol_host as p
 
 _CHUNK = 4096
 COUNTERS = ("frames_ok", "bad_crc", "bad_length", "unknown_type", "wrong_version")
