@@ -102,46 +102,47 @@ def stale_field(ftype, values, conn_id):
     return last
 
 
-# type -> payload struct format ("" is an empty payload).  The field names are host-only
+# type -> payload struct format (b"" is an empty payload).  Bytes, not str: a short str literal
+# is an interned name on the board, a bytes literal is not.  The field names are host-only
 # (firmware/protocol_host.py pairs them with these formats): the board needs the sizes alone.
 REQUEST = {
-    T_PING: "",
-    T_SET_SETPOINT: "<hH",  # setpoint_rpm_q4, conn_id
-    T_SET_GAINS: "<iii",
-    T_GET_GAINS: "",
-    T_SAVE_GAINS: "<iii",  # the gains running, to store
-    T_STREAM: "<BH",
-    T_STEP: "<BhIH",
-    T_PRBS: "<BhBHHH",
-    T_CHIRP: "<BhHHIH",
-    T_RELAY: "<HHH",
-    T_STOP: "",
-    T_ESTOP: "",
-    T_STATUS: "",
-    T_CLEAR_FAULTS: "",
-    T_REPL: "",
-    T_CONFIG: "",
-    T_COUNTERS: "",
-    T_TRIAL: "<iiiIHH",
-    T_KEEP: "<B",
-    T_RELAY_RESULT: "",
+    T_PING: b"",
+    T_SET_SETPOINT: b"<hH",  # setpoint_rpm_q4, conn_id
+    T_SET_GAINS: b"<iii",
+    T_GET_GAINS: b"",
+    T_SAVE_GAINS: b"<iii",  # the gains running, to store
+    T_STREAM: b"<BH",
+    T_STEP: b"<BhIH",
+    T_PRBS: b"<BhBHHH",
+    T_CHIRP: b"<BhHHIH",
+    T_RELAY: b"<HHH",
+    T_STOP: b"",
+    T_ESTOP: b"",
+    T_STATUS: b"",
+    T_CLEAR_FAULTS: b"",
+    T_REPL: b"",
+    T_CONFIG: b"",
+    T_COUNTERS: b"",
+    T_TRIAL: b"<iiiIHH",
+    T_KEEP: b"<B",
+    T_RELAY_RESULT: b"",
 }
 # command type -> the format of the fields its ACK carries after the command type byte
 REPLY = {
-    T_PING: "<BBBBHBH",
-    T_GET_GAINS: "<iii",
-    T_STATUS: "<HBBBBHIIIIIIIIIBbBBBI",
-    T_CONFIG: "<HHHBBHBHHHHBHHHBIH",
-    T_COUNTERS: "<HHHHHHH",
-    T_CLEAR_FAULTS: "<H",
-    T_RELAY_RESULT: "<BBHHIII",
+    T_PING: b"<BBBBHBH",
+    T_GET_GAINS: b"<iii",
+    T_STATUS: b"<HBBBBHIIIIIIIIIBbBBBI",
+    T_CONFIG: b"<HHHBBHBHHHHBHHHBIH",
+    T_COUNTERS: b"<HHHHHHH",
+    T_CLEAR_FAULTS: b"<H",
+    T_RELAY_RESULT: b"<BBHHIII",
 }
 # board -> host messages other than ACK
 MESSAGE = {
-    _T_NAK: "<BBB",
-    _T_TELEM: "<HhhH",
-    _T_TELEM_EXT: "<HhhHHhhh",
-    T_BOOT: "<BBBHB",
+    _T_NAK: b"<BBB",
+    _T_TELEM: b"<HhhH",
+    _T_TELEM_EXT: b"<HhhHHhhh",
+    T_BOOT: b"<BBBHB",
 }
 
 _I32 = const(0x7FFFFFFF)
@@ -174,7 +175,10 @@ def _sizes():
     for t in MESSAGE:
         _MIN_LEN[t] = _MAX_LEN[t] = struct.calcsize(MESSAGE[t])
     _MIN_LEN[_T_ACK] = 1
-    _MAX_LEN[_T_ACK] = 1 + max(struct.calcsize(r) for r in REPLY.values())
+    n = 0
+    for t in REPLY:
+        n = max(n, struct.calcsize(REPLY[t]))
+    _MAX_LEN[_T_ACK] = 1 + n
 
 
 _sizes()
@@ -325,7 +329,7 @@ def encode_telemetry_ext_into(buf, seq, t_us, setpoint_q4, rpm_q4, duty_q27, fau
 
 
 def pack_ack(command, seq, values=()):
-    fmt = REPLY[command] if command in REPLY else ""
+    fmt = REPLY[command] if command in REPLY else b""
     reply = struct.pack(fmt, *values) if fmt else b""
     return encode(_T_ACK, seq, bytes((command,)) + reply)
 

@@ -118,7 +118,7 @@ def unpack_reply(command, payload):
     """An ACK's payload -> the reply fields of `command` (ValueError if it is not its ACK)."""
     if payload[0] != command:
         raise ValueError("ACK for another command")
-    fmt = _BOARD_REPLY[command] if command in _BOARD_REPLY else ""
+    fmt = _BOARD_REPLY[command] if command in _BOARD_REPLY else b""
     if len(payload) != 1 + (struct.calcsize(fmt) if fmt else 0):
         raise ValueError("ACK of wrong length")
     return unpack(fmt, payload, 1)
@@ -175,10 +175,13 @@ _MESSAGE_FIELDS = {
     T_BOOT: FW_FIELDS + ("rate_hz", "reset_cause"),
 }
 # type -> (payload struct format, field names), as the host reads them: the board's formats
-# (firmware.protocol) with their names, in place of the star-imported formats-only tables
-REQUEST = {t: (fmt, _REQUEST_FIELDS[t]) for t, fmt in _BOARD_REQUEST.items()}  # type: ignore[misc]
-REPLY = {t: (fmt, _REPLY_FIELDS[t]) for t, fmt in _BOARD_REPLY.items()}  # type: ignore[misc]
-MESSAGE = {t: (fmt, _MESSAGE_FIELDS[t]) for t, fmt in _BOARD_MESSAGE.items()}  # type: ignore[misc]
+# (firmware.protocol, bytes there) as str with their names, in place of the star-imported
+# formats-only tables
+REQUEST = {t: (fmt.decode(), _REQUEST_FIELDS[t])  # type: ignore[misc]
+           for t, fmt in _BOARD_REQUEST.items()}
+REPLY = {t: (fmt.decode(), _REPLY_FIELDS[t]) for t, fmt in _BOARD_REPLY.items()}  # type: ignore[misc]
+MESSAGE = {t: (fmt.decode(), _MESSAGE_FIELDS[t])  # type: ignore[misc]
+           for t, fmt in _BOARD_MESSAGE.items()}
 
 TYPE_NAMES = {
     T_PING: "ping", T_SET_SETPOINT: "set_setpoint", T_SET_GAINS: "set_gains",
