@@ -128,6 +128,19 @@ SP_SHIFT = _SP_SHIFT
 E_MAX_Q4 = _E_MAX
 
 
+# Where `step_coefficients` puts what the step multiplies and clamps by: the step indexes the
+# tuple in force (one attribute, one name on the board, instead of one per coefficient).
+_KP = const(3)
+_KI_STEP = const(4)
+_KI_SHIFT = const(5)
+_KI_ROUND = const(6)
+_POLE = const(7)
+_KD_STEP = const(8)
+_E_LIM_P = const(9)
+_E_LIM_I = const(10)
+_DY_LIM = const(11)
+
+
 def _limit(coeff, bound):
     """Largest |x| with coeff * |x| <= bound (no limit needed when coeff is 0)."""
     return bound // coeff if coeff else _E_MAX
@@ -140,12 +153,10 @@ class Pid:
                  out_min_q27=0, out_max_q27=DUTY_ONE):
         self.rate_hz = rate_hz
         self.d_filter_hz = d_filter_hz
-        self._dt_us = period_us(rate_hz)
-        filter_tf_us(d_filter_hz)
-        self._kp = 0
-        self._e_lim_p = _E_MAX
+        self._c = step_coefficients(0, 0, 0, rate_hz, d_filter_hz)  # in force; checks the rates
         self._i_q27 = out_min_q27
-        self.set_slew(slew_rpm_per_s)
+        self._slew_q12 = slew_step_q12(slew_rpm_per_s, rate_hz)  # setpoint slew, rider comfort
+        self.slew_rpm_per_s = slew_rpm_per_s
         self.set_output_limits(out_min_q27, out_max_q27)
         self.reset(0, out_min_q27)
         self.set_gains(0, 0, 0)
@@ -169,26 +180,21 @@ class Pid:
 
     def gains_q23(self):
         """The gains in force (or staged for the next step): (kp_q23, ki_q23, kd_q23)."""
-        g = self._staged or (self.kp_q23, self.ki_q23, self.kd_q23)
+        g = self._staged or self._c
         return g[0], g[1], g[2]
 
     def _apply(self, g):
         e = self._e_q4  # move the change of P into I, so u does not jump
-        old_p = self._kp * (self._e_lim_p if e > self._e_lim_p else
-                            -self._e_lim_p if e < -self._e_lim_p else e)
-        (self.kp_q23, self.ki_q23, self.kd_q23, self._kp, self._ki_step, self._ki_shift,
-         self._ki_round, self._pole, self._kd_step, self._e_lim_p, self._e_lim_i,
-         self._dy_lim) = g
-        lim = self._e_lim_p
-        i = self._i_q27 + old_p - self._kp * (lim if e > lim else -lim if e < -lim else e)
+        c = self._c
+        lim = c[_E_LIM_P]
+        old_p = c[_KP] * (lim if e > lim else -lim if e < -lim else e)
+        self._c = g
+        self.kp_q23, self.ki_q23, self.kd_q23 = g[0], g[1], g[2]
+        lim = g[_E_LIM_P]
+        i = self._i_q27 + old_p - g[_KP] * (lim if e > lim else -lim if e < -lim else e)
         self._i_q27 = self._out_max if i > self._out_max else self._out_min if (
             i < self._out_min) else i
         self._staged = None
-
-    def set_slew(self, slew_rpm_per_s):
-        """Setpoint slew limit in rpm/s (0: none), for rider comfort."""
-        self._slew_q12 = slew_step_q12(slew_rpm_per_s, self.rate_hz)
-        self.slew_rpm_per_s = slew_rpm_per_s
 
     def set_output_limits(self, out_min_q27, out_max_q27):
         if not 0 <= out_min_q27 < out_max_q27 <= DUTY_ONE:
@@ -236,16 +242,17 @@ class Pid:
         e = ((sp + _SP_ROUND) >> _SP_SHIFT) - rpm_q4
         self._e_q4 = e
 
-        lim = self._e_lim_p
-        p = self._kp * (lim if e > lim else -lim if e < -lim else e)
+        c = self._c
+        lim = c[_E_LIM_P]
+        p = c[_KP] * (lim if e > lim else -lim if e < -lim else e)
 
         dy = rpm_q4 - self._rpm_prev_q4
         self._rpm_prev_q4 = rpm_q4
-        lim = self._dy_lim
+        lim = c[_DY_LIM]
         dy = lim if dy > lim else -lim if dy < -lim else dy
         d = self._d_q27
-        a = self._pole
-        d = a * (d >> _POLE_Q) + ((a * (d & _POLE_MASK)) >> _POLE_Q) - self._kd_step * dy
+        a = c[_POLE]
+        d = a * (d >> _POLE_Q) + ((a * (d & _POLE_MASK)) >> _POLE_Q) - c[_KD_STEP] * dy
         d = _TERM_MAX if d > _TERM_MAX else -_TERM_MAX if d < -_TERM_MAX else d
         self._d_q27 = d
 
@@ -255,9 +262,9 @@ class Pid:
         lo = self._out_min
         sat = 1 if u > hi else -1 if u < lo else 0
         if not ((sat > 0 and e > 0) or (sat < 0 and e < 0)):
-            lim = self._e_lim_i
+            lim = c[_E_LIM_I]
             ei = lim if e > lim else -lim if e < -lim else e
-            i += (self._ki_step * ei + self._ki_round) >> self._ki_shift
+            i += (c[_KI_STEP] * ei + c[_KI_ROUND]) >> c[_KI_SHIFT]
             self._i_q27 = hi if i > hi else lo if i < lo else i
         self.p_q27 = p
         self.i_q27 = i_now
