@@ -50,8 +50,6 @@ MODE_EXCITE = const(2)  # a step, PRBS or chirp (open loop on duty, or closed lo
 MODE_RELAY = const(3)  # the relay test around the setpoint
 MODE_ESTOP = const(4)  # emergency stop latched: duty 0 until clear_faults
 
-_SLOT = const(22)  # bytes of a telemetry slot: the extended frame on the wire
-
 
 def _boot_conn_id():
     """A connection id for this boot: random where the port has os.urandom (rp2, esp32,
@@ -95,15 +93,6 @@ class App:
         self.trial = Trial(ms_steps(cfg.trial_osc_ms, per))
         self._gen = self._step  # type: Step | Prbs | Chirp
         self._gen_duty = 1  # the running generator drives duty (1) or the setpoint (0)
-        self._init_state()
-        self._init_ring(cfg.telemetry_slots)
-        gc.collect()  # the imports' garbage goes before service.py's code loads: a lower peak
-        from firmware.service import Service
-
-        self._svc = Service(self)  # loads the gains
-        self.decoder = self._svc.decoder
-
-    def _init_state(self):
         self.mode = MODE_IDLE
         self.liveness = 0
         self.rpm_q4 = 0
@@ -123,12 +112,13 @@ class App:
         self.svc_faults = 0  # faults the main loop owns (store, watchdog), or'ed into faults()
         self.quit = 0  # set after T_REPL's ACK: the board's run loop returns
         self.conn_id = _boot_conn_id()  # ping reports it; changed whenever the motor rests
-
-    def _init_ring(self, slots):
-        """The telemetry ring: the control step fills slot _tw, the main loop sends from _tr."""
-        self._slots = [bytearray(_SLOT) for _ in range(slots)]
-        self._slot_len = bytearray(slots)
-        self._slot_mask = slots - 1
+        # the telemetry ring: the control step fills slot _tw, the main loop sends from _tr
+        n = cfg.telemetry_slots
+        self._slots = []  # type: list
+        for _ in range(n):
+            self._slots.append(bytearray(p.TELEM_EXT_WIRE))
+        self._slot_len = bytearray(n)
+        self._slot_mask = n - 1
         self._tw = 0  # next slot the control step fills
         self._tr = 0  # next slot the main loop sends
         self._stream = p.STREAM_OFF
@@ -136,6 +126,11 @@ class App:
         self._decim_n = 0
         self._tx_seq = 0
         self.tx_dropped = 0
+        gc.collect()  # the imports' garbage goes before service.py's code loads: a lower peak
+        from firmware.service import Service
+
+        self._svc = Service(self)  # loads the gains
+        self.decoder = self._svc.decoder
 
     def faults(self):
         return self.fs.faults | self.svc_faults
@@ -165,9 +160,9 @@ class App:
         """1 while the loop holds a nonzero setpoint: an operating point for a trial or relay."""
         return 1 if self.mode == MODE_SPEED and self.target_q4 > 0 else 0
 
-    def stream(self, mode, decim):
-        """Stream telemetry (protocol.STREAM_*) every `decim` control steps."""
-        self._decim = decim
+    def stream(self, mode, n):
+        """Stream telemetry (protocol.STREAM_*) every `n` control steps."""
+        self._decim = n
         self._decim_n = 0
         self._stream = mode
 
@@ -292,10 +287,10 @@ class App:
         """The motor comes to rest: commands made before now are stale (protocol.E_STALE)."""
         self.conn_id = (self.conn_id + 1) & 0xFFFF
 
-    def _revert(self, why):
+    def _revert(self, reason):
         """End a running trial: the gains that ran before it come back, bumplessly; after a
         limit cycle or an excursion, from the duty that held the speed before the trial."""
-        how = self.trial.stop(why)
+        how = self.trial.stop(reason)
         if how == 2:
             self.pid.reset(self.rpm_q4, self.trial.duty_q27)
         if how:
@@ -419,13 +414,13 @@ class App:
         self.mode = MODE_EXCITE
         return 0
 
-    def _set_setpoint(self, sp_q4, rpm):
+    def _set_setpoint(self, setpoint_q4, rpm):
         if self.mode == MODE_IDLE:
-            if sp_q4 == 0:
+            if setpoint_q4 == 0:
                 return
             self.pid.reset(rpm, 0)
             self.mode = MODE_SPEED
-        self.target_q4 = sp_q4
+        self.target_q4 = setpoint_q4
         self._ramp_sp_q12 = -1
-        self._holding = 1 if sp_q4 else 0
+        self._holding = 1 if setpoint_q4 else 0
         self.fs.heard()

@@ -50,11 +50,8 @@ class Service:
         self._up_us = 0
         self.uptime_ms = 0
         self.frames_tx = 0
+        # the gains: the stored ones if they load and fit this rate and filter, else the defaults
         self.store = GainStore(self.board.fs_root)
-        self._load_gains()
-
-    def _load_gains(self):
-        app = self.app
         status = self.store.load()
         gains = self.store.gains
         if status != LOADED or gains is None:
@@ -74,7 +71,12 @@ class Service:
 
     def poll(self, now_us):
         self._now_us = now_us
-        self._count_uptime(now_us)
+        if self._svc_us is not None:
+            self._up_us += ticks_diff(now_us, self._svc_us)
+            ms = self._up_us // MS_US
+            self.uptime_ms += ms
+            self._up_us -= ms * MS_US
+        self._svc_us = now_us
         if not self._booted:
             self._booted = 1
             boot = struct.pack(p.MESSAGE[p.T_BOOT], MAJOR, MINOR, PATCH,
@@ -86,15 +88,7 @@ class Service:
             self._finish(pending)
         if self._pending is None:
             self._receive()
-        self._send_telemetry()
-
-    def _count_uptime(self, now_us):
-        if self._svc_us is not None:
-            self._up_us += ticks_diff(now_us, self._svc_us)
-            ms = self._up_us // MS_US
-            self.uptime_ms += ms
-            self._up_us -= ms * MS_US
-        self._svc_us = now_us
+        self.frames_tx += self.app.send_telemetry(self.board.write_serial)
 
     def _receive(self):
         """Feed the decoder frame by frame, stopping while a command waits in the mailbox."""
@@ -113,14 +107,12 @@ class Service:
             self.decoder.feed(self._rx_view[start:i])
         self._rx_pos = i
 
-    def _send_telemetry(self):
-        self.frames_tx += self.app.send_telemetry(self.board.write_serial)
-
-    def _send(self, frame, ftype, seq, crc):
-        self._last_key = (ftype, seq, crc)
-        self._last_reply = frame
+    def _send(self, data, key):
+        """Send the reply to the command `key` (type, seq, payload crc), kept for its retries."""
+        self._last_key = key
+        self._last_reply = data
         self._last_us = self._now_us
-        self.board.write_serial(frame)
+        self.board.write_serial(data)
 
     def _on_bad(self, error, ftype, seq):
         if ftype >= 0 and seq >= 0:  # the host retries at once on a bad-CRC NAK
@@ -134,7 +126,7 @@ class Service:
             self.board.write_serial(self._last_reply)  # a retry: answer, do not act again
             return
         if ftype not in p.REQUEST:
-            self._send(p.pack_nak(ftype, seq, p.E_NOT_RESPONSE), ftype, seq, crc)
+            self._send(p.pack_nak(ftype, seq, p.E_NOT_RESPONSE), key)
             return
         values = p.unpack_request(ftype, payload)
         bad = self.decoder.check(ftype, values)  # counts out_of_range
@@ -144,31 +136,28 @@ class Service:
             if bad >= 0:  # within the wire's ranges, outside this board's
                 self.decoder.out_of_range += 1
         if bad >= 0:
-            self._send(p.pack_nak(ftype, seq, p.E_OUT_OF_RANGE, bad), ftype, seq, crc)
+            self._send(p.pack_nak(ftype, seq, p.E_OUT_OF_RANGE, bad), key)
         elif reply is not None:
-            self._send(reply, ftype, seq, crc)
+            self._send(reply, key)
         else:
             self._pending = key
 
-    def _finish(self, pending):
+    def _finish(self, key):
+        """Answer the command `key` the control step has taken from the mailbox."""
         app = self.app
-        ftype, seq, crc = pending
+        ftype, seq = key[0], key[1]
         self._pending = None
         err = app.req_err
         if err:
-            frame = p.pack_nak(ftype, seq, err, app.req_field)
+            data = p.pack_nak(ftype, seq, err, app.req_field)
         elif ftype == p.T_CLEAR_FAULTS:
-            frame = p.pack_ack(ftype, seq, (app.req_out | self._clear_svc_faults(),))
+            app.svc_faults &= FAULT_STORE  # the store flag stays until a good save
+            data = p.pack_ack(ftype, seq, (app.req_out | app.svc_faults,))
         else:
-            frame = p.pack_ack(ftype, seq)
-        self._send(frame, ftype, seq, crc)
+            data = p.pack_ack(ftype, seq)
+        self._send(data, key)
         if ftype == p.T_REPL and not err:
             app.quit = 1
-
-    def _clear_svc_faults(self):
-        app = self.app
-        app.svc_faults &= FAULT_STORE  # the store flag stays until a good save
-        return app.svc_faults
 
     def _post(self, ftype, values):
         self.app.post(ftype, values)
@@ -281,12 +270,12 @@ class Service:
         self.store_status = LOADED
         return p.pack_ack(ftype, seq)
 
-    def _steps(self, duration_ms):
-        return ms_steps(duration_ms, self.app.period_us)
+    def _steps(self, ms):
+        return ms_steps(ms, self.app.period_us)
 
     def _configure(self, ftype, values):
         """Prepare the generator for a step/prbs/chirp (none runs); the bad field, or -1."""
-        if not self._within(values[0], values[1], ftype == p.T_STEP):
+        if not self._within(ftype, values):
             return 1
         app = self.app
         amp = values[1]
@@ -312,14 +301,17 @@ class Service:
                 return 3 if "f1" in exc.args[0] else 2
         return -1
 
-    def _within(self, target, amp, one_sided):
-        """Whether operating point +- amp (+ amp only for a step) stays inside the limits.
+    def _within(self, ftype, values):
+        """Whether the test's operating point +- its amplitude (+ only, for a step) stays
+        inside the limits.
 
         Clipping would corrupt the identification: start a duty excitation from a
         closed-loop operating point (set a setpoint first).
         """
         app = self.app
-        if target == p.TARGET_SETPOINT:
+        amp = values[1]
+        one_sided = ftype == p.T_STEP
+        if values[0] == p.TARGET_SETPOINT:
             center, hi = app.target_q4, app.setpoint_max_q4
         else:
             center, hi = app.duty_q27, app.fs.duty_max_q27
@@ -347,11 +339,17 @@ class Service:
     def _status(self):
         app = self.app
         d = self.decoder
+        # free heap bytes after a collection (`host flash` warns when little is left after
+        # boot); 0 where the interpreter does not say (CPython)
+        heap_free = 0
+        if hasattr(gc, "mem_free"):
+            gc.collect()
+            heap_free = gc.mem_free() & 0xFFFFFFFF
         return (app.faults(), app.mode, MAJOR, MINOR, PATCH, app.config.rate_hz,
                 self.uptime_ms & 0xFFFFFFFF, d.frames_ok, d.bad_crc, d.bad_length,
                 d.unknown_type, d.wrong_version, d.out_of_range, self.frames_tx,
                 app.tx_dropped, app.hall.state, app.hall.direction, self.store_status,
-                app.trial.state, app.trial.reason, _heap_free())
+                app.trial.state, app.trial.reason, heap_free)
 
     def _counters(self):
         fs = self.app.fs
@@ -370,16 +368,6 @@ class Service:
 
 def _u16(n):
     return n if n < 0xFFFF else 0xFFFF
-
-
-def _heap_free():
-    """Free heap bytes after a collection (`host flash` warns when little is left after boot);
-    0 where the interpreter does not say (CPython)."""
-    mem_free = getattr(gc, "mem_free", None)
-    if mem_free is None:
-        return 0
-    gc.collect()
-    return mem_free() & 0xFFFFFFFF
 
 
 def _is_test(ftype):
