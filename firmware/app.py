@@ -70,11 +70,11 @@ class App:
         self.config = cfg
         self.period_us = per = period_us(cfg.rate_hz)
         if cfg.telemetry_slots & (cfg.telemetry_slots - 1):
-            raise ValueError("telemetry_slots must be a power of two")
+            raise ValueError("telemetry_slots")  # a power of two
         if not 0 < cfg.setpoint_max_rpm < cfg.overspeed_rpm:
-            raise ValueError("need 0 < setpoint_max_rpm < overspeed_rpm")
+            raise ValueError("setpoint_max_rpm")  # 0 < setpoint_max_rpm < overspeed_rpm
         if not 0 < cfg.test_max_s * cfg.rate_hz < 0x20000000:
-            raise ValueError("test_max_s must be > 0 and < 2**29 control steps")
+            raise ValueError("test_max_s")  # > 0 and < 2**29 control steps
         self.hall = HallRpm(cfg.pole_pairs, cfg.hall_n_avg, cfg.hall_timeout_us,
                             cfg.hall_min_edge_us)
         duty_max, duty_slew = duty_limits_q27(cfg.duty_max_pct, cfg.duty_slew_pct_per_s,

@@ -7,7 +7,8 @@ adds it to the operating point it started from.  The relay produces a duty.
 Each generator has three halves: `configure(...)` from the main loop (validates,
 precomputes, may allocate, raises ValueError), `start()` and `step()` from the
 control step (integer only, allocation-free, every intermediate inside +-2**30).
-After the last sample `done` is 1 and `step` returns 0.
+After the last sample `done` is 1 and `step` returns 0.  A ValueError's message is the name of
+the argument out of its range (a name the board has already: a sentence would cost its heap).
 """
 
 from firmware.fixedpoint import const
@@ -57,7 +58,7 @@ def sin_q14(phase):
 
 def _check_amp(amp):
     if not -_AMP_MAX <= amp <= _AMP_MAX:
-        raise ValueError("amplitude must be within +-32767")
+        raise ValueError("amp")  # within +-32767
 
 
 class Step:
@@ -70,7 +71,7 @@ class Step:
     def configure(self, amp, n_steps):
         _check_amp(amp)
         if not 0 <= n_steps < 0x40000000:
-            raise ValueError("n_steps must be 0..2**30-1")
+            raise ValueError("n_steps")
         self.amp = amp
         self.n_steps = n_steps
 
@@ -100,11 +101,11 @@ class Prbs:
     def configure(self, amp, order, seed, bit_steps, n_bits=0):
         _check_amp(amp)
         if not 3 <= order <= 16:
-            raise ValueError("order must be 3..16")
+            raise ValueError("order")
         if not 1 <= seed < (1 << order):
-            raise ValueError("seed must be a nonzero order-bit state")
+            raise ValueError("seed")  # a nonzero state of the order-bit register
         if not 1 <= bit_steps <= 10_000 or not 0 <= n_bits <= 0x3FFFFFFF // bit_steps:
-            raise ValueError("bit_steps must be 1..10000 and n_bits * bit_steps < 2**30")
+            raise ValueError("bit_steps")  # and n_bits * bit_steps < 2**30
         self.amp = amp
         self.order = order
         self.seed = seed
@@ -157,16 +158,16 @@ class Chirp:
         self.start()
 
     def configure(self, amp, f0_mhz, f1_mhz, n_steps, period_us):
-        """ValueError (args[0] names 'f0' or 'f1') if a frequency reaches half the rate."""
+        """ValueError("f0_mhz") or ("f1_mhz") if a frequency reaches half the rate."""
         _check_amp(amp)
         if not 1 <= n_steps < 0x20000000:
-            raise ValueError("n_steps must be 1..2**29-1")
+            raise ValueError("n_steps")
         inc0 = _increment(f0_mhz, period_us)
         inc1 = _increment(f1_mhz, period_us)
         if not 0 <= inc0 < _HALF_TURN:
-            raise ValueError("f0 must be below half the control rate")
+            raise ValueError("f0_mhz")
         if not 0 <= inc1 < _HALF_TURN:
-            raise ValueError("f1 must be below half the control rate")
+            raise ValueError("f1_mhz")
         self.amp = amp
         self.n_steps = n_steps
         self._inc0 = inc0
@@ -223,12 +224,18 @@ class Relay:
         self.cycles_done = 0
 
     def configure(self, amp_q27, hyst_q4, cycles, timeout_steps, limit_q4, overspeed_q4):
-        if not 0 < amp_q27 <= 0x8000000 or not 0 <= hyst_q4 < limit_q4:
-            raise ValueError("0 < amplitude <= full duty and 0 <= hysteresis < limit")
-        if not 1 <= cycles <= 100 or not 1 <= timeout_steps < 0x10000000:
-            raise ValueError("cycles must be 1..100 and timeout_steps 1..2**28-1")
-        if not 0 < limit_q4 <= 0x7FFF or not 0 < overspeed_q4 <= 0x7FFF:
-            raise ValueError("limits must be 1..32767 rpm_q4")
+        if not 0 < amp_q27 <= 0x8000000:  # full duty
+            raise ValueError("amp_q27")
+        if not 0 <= hyst_q4 < limit_q4:
+            raise ValueError("hyst_q4")
+        if not 1 <= cycles <= 100:
+            raise ValueError("cycles")
+        if not 1 <= timeout_steps < 0x10000000:
+            raise ValueError("timeout_steps")
+        if not 0 < limit_q4 <= 0x7FFF:
+            raise ValueError("limit_q4")
+        if not 0 < overspeed_q4 <= 0x7FFF:
+            raise ValueError("overspeed_q4")
         self.amp_q27 = amp_q27
         self.hyst_q4 = hyst_q4
         self.cycles = cycles

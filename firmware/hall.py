@@ -40,14 +40,15 @@ class HallRpm:
 
     def __init__(self, pole_pairs=23, n_avg=6, timeout_us=250_000, min_edge_us=100):
         if not 1 <= pole_pairs <= 100:
-            raise ValueError("pole_pairs must be 1..100")
+            raise ValueError("pole_pairs")
         self._k_q4 = _Q4_RPM_US // pole_pairs  # rpm_q4 * us for one edge interval
         # rpm_q4 = (n * k + span / 2) // span with span < n * timeout: keep it a small int
         if not 1 <= n_avg <= 48 or n_avg * (self._k_q4 + timeout_us) > 0x3FFFFFFF:
-            raise ValueError("n_avg must be 1..48 and n_avg * (1.6e8 / pole_pairs + timeout_us)"
-                             " < 2**30")
-        if not 1000 <= timeout_us <= 5_000_000 or not 0 <= min_edge_us < 10_000:
-            raise ValueError("timeout_us must be 1000..5e6 and min_edge_us 0..9999")
+            raise ValueError("n_avg")  # 1..48, n_avg * (1.6e8 / pole_pairs + timeout_us) < 2**30
+        if not 1000 <= timeout_us <= 5_000_000:
+            raise ValueError("timeout_us")
+        if not 0 <= min_edge_us < 10_000:
+            raise ValueError("min_edge_us")
         self.pole_pairs = pole_pairs
         self.n_avg = n_avg
         self.timeout_us = timeout_us

@@ -298,7 +298,7 @@ class Service:
             try:
                 app.generator(ftype).configure(amp, values[2], values[3], n, app.period_us)
             except ValueError as exc:
-                return 3 if "f1" in exc.args[0] else 2
+                return 3 if exc.args[0] == "f1_mhz" else 2
         return -1
 
     def _within(self, ftype, values):

@@ -69,7 +69,7 @@ class Trial:
 
     def __init__(self, osc_steps):
         if not 1 <= osc_steps <= 0x3FFFFFFF:
-            raise ValueError("osc_steps must be 1..2**30-1")
+            raise ValueError("osc_steps")  # 1..2**30-1
         self.osc_steps = osc_steps
         self._s = array("i", [0] * _N_STATE)
         self.state = TRIAL_NONE
