@@ -255,21 +255,17 @@ def _finish(buf, n_payload):
     return end + 1
 
 
-def encode_into(buf, ftype, seq, payload, n_payload):
-    """Encode one frame into buf (len >= n_payload + 6); return its wire length."""
-    buf[1] = (VERSION << 5) | ftype
-    buf[2] = seq & 0xFF
-    for i in range(n_payload):
-        buf[3 + i] = payload[i]
-    return _finish(buf, n_payload)
-
-
 def encode(ftype, seq, payload=b""):
     """One frame as wire bytes, delimiter included (allocates: for commands and replies)."""
-    if len(payload) > _MAX_PAYLOAD:
+    n = len(payload)
+    if n > _MAX_PAYLOAD:
         raise ValueError("payload too long")
-    buf = bytearray(len(payload) + 6)
-    return bytes(buf[: encode_into(buf, ftype, seq, payload, len(payload))])
+    buf = bytearray(n + 6)
+    buf[1] = (VERSION << 5) | ftype
+    buf[2] = seq & 0xFF
+    for i in range(n):
+        buf[3 + i] = payload[i]
+    return bytes(buf[: _finish(buf, n)])
 
 
 def _put16(buf, i, v):

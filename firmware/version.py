@@ -5,4 +5,3 @@ from firmware.fixedpoint import const
 MAJOR = const(0)
 MINOR = const(1)
 PATCH = const(0)
-VERSION = "%d.%d.%d" % (MAJOR, MINOR, PATCH)
