@@ -130,9 +130,7 @@ def test_the_firmware_as_host_flash_installs_it_runs_on_a_board_sized_heap(board
     mem_free = int(err.split("mem_free ")[1].split()[0])
     record_property("mem_free", mem_free)
     print(f"gc.mem_free() after the run on a {HEAP} heap: {mem_free} bytes")
-    assert mem_free > 0
-    if mem_free < MARGIN:  # issue 17 open: 15 104 B left since the trial and the relay result
-        pytest.xfail(f"{mem_free} bytes free on {HEAP}, under host flash's {MARGIN} margin")
+    assert mem_free >= MARGIN, f"{mem_free} bytes free on {HEAP}, under host flash's margin"
 
 
 class _ManifestOptions:
@@ -162,10 +160,9 @@ def test_the_frozen_manifest_holds_what_host_flash_copies(board):
 
 
 BUDGET = 48 * 1024  # bytes resident on a 32-bit board, firmware and board modules (issue 17)
-# What the firmware keeps today (rp2 54 288, esp32 ~54 000 B: the gain trial, the connection
-# id and the new messages took the names past the pool's 621st): no growth past this while the
-# 48 KB goal is open.
-CEILING = 56 * 1024
+# What the firmware keeps today (bench ram: rp2 48 496, esp32 48 224 B) and a little: a change
+# that adds more than this is seen here even while it stays inside the budget.
+CEILING = 48_496 + 512
 
 
 def _resident(board, tmp_path) -> dict:
@@ -189,8 +186,6 @@ def test_a_boards_firmware_does_not_grow_past_its_ceiling_on_the_32_bit_port(boa
     assert got["resident_bytes"] <= CEILING, got
 
 
-@pytest.mark.xfail(strict=True, reason="issue 17 open: 54.3 KB resident since the trial and "
-                   "protocol 2 (bench ram); the names must drop under the pool's 621st")
 @pytest.mark.parametrize("board", ["rp2", "esp32"])
 def test_a_boards_firmware_keeps_within_its_budget_on_the_32_bit_port(board, tmp_path):
     """A new module or message that pushes the names past the pool's next step
