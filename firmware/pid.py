@@ -79,7 +79,7 @@ def coefficients(kp_q23, ki_q23, kd_q23, rate_hz, d_filter_hz):
     # The finest scale whose products stay in range: the largest shift <= _KI_SHIFT_MAX with
     # ki_step * _E_MAX <= _INC_MAX, else 0.  ki_step never decreases as the shift grows, so
     # the test holds for every shift up to the answer and for none above: a binary search
-    # finds it in 5 tries (a scan down from 29 took up to 30 big-int products).
+    # finds it in 5 tries.
     ki_dt = ki_q23 * dt_us
     ki_shift, hi = 0, _KI_SHIFT_MAX
     while ki_shift < hi:  # the answer is in [ki_shift, hi]
