@@ -273,11 +273,12 @@ def wait_for_firmware(port: str, baud: int, timeout_s: float | None = None) -> l
 
 
 def check_version(info: linkmod.BoardInfo, port: str) -> None:
-    from firmware.version import VERSION
+    from firmware.version import MAJOR, MINOR, PATCH
 
-    if info.firmware_version != VERSION or info.protocol_version != protocol.VERSION:
+    flashed = f"{MAJOR}.{MINOR}.{PATCH}"  # as BoardInfo formats the board's reply
+    if info.firmware_version != flashed or info.protocol_version != protocol.VERSION:
         raise HostError(f"the board on {port} reports firmware {info.firmware_version} "
-                        f"(protocol {info.protocol_version}) after flashing {VERSION} "
+                        f"(protocol {info.protocol_version}) after flashing {flashed} "
                         f"(protocol {protocol.VERSION})")
 
 
