@@ -25,7 +25,7 @@ import sys
 import tempfile
 
 from firmware import protocol_host as p
-from firmware.fixedpoint import gain_to_q23
+from firmware.fixedpoint_host import gain_to_q23
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 SCRIPT = ROOT / "bench" / "mp" / "ram_boot.py"

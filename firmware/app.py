@@ -35,20 +35,20 @@ import gc
 
 from firmware import protocol as p
 from firmware.config import Config, duty_limits_q27, ms_steps, per_step
-from firmware.excite import RELAY_RUNNING, Chirp, Prbs, Relay, Step
+from firmware.excite import Chirp, Prbs, Relay, Step
 from firmware.failsafe import BLOCKING, Failsafe
 from firmware.fixedpoint import DUTY_AMP_SHIFT, DUTY_ONE, RPM_ONE, const, q27_to_u16
 from firmware.hall import HallRpm
 from firmware.pid import SP_SHIFT, Pid, period_us
 from firmware.protocol import FAULT_COMM_TIMEOUT, FAULT_ESTOP, stale_field
-from firmware.trial import R_HOST, R_STOPPED, TRIAL_RUNNING, Trial
+from firmware.trial import Trial
 
-# Modes (the `mode` byte of status)
-MODE_IDLE = const(0)  # duty 0, waiting for a setpoint or a test
-MODE_SPEED = const(1)  # closed-loop speed control at the setpoint
-MODE_EXCITE = const(2)  # a step, PRBS or chirp (open loop on duty, or closed loop on setpoint)
-MODE_RELAY = const(3)  # the relay test around the setpoint
-MODE_ESTOP = const(4)  # emergency stop latched: duty 0 until clear_faults
+# Modes: the `mode` byte of status (named in firmware/protocol_host.py)
+_MODE_IDLE = const(0)  # duty 0, waiting for a setpoint or a test
+_MODE_SPEED = const(1)  # closed-loop speed control at the setpoint
+_MODE_EXCITE = const(2)  # a step, PRBS or chirp (open loop on duty, or closed loop on setpoint)
+_MODE_RELAY = const(3)  # the relay test around the setpoint
+_MODE_ESTOP = const(4)  # emergency stop latched: duty 0 until clear_faults
 
 
 def _boot_conn_id():
@@ -93,7 +93,7 @@ class App:
         self.trial = Trial(ms_steps(cfg.trial_osc_ms, per))
         self._gen = self._step  # type: Step | Prbs | Chirp
         self._gen_duty = 1  # the running generator drives duty (1) or the setpoint (0)
-        self.mode = MODE_IDLE
+        self.mode = _MODE_IDLE
         self.liveness = 0
         self.rpm_q4 = 0
         self.duty_q27 = 0
@@ -102,7 +102,7 @@ class App:
         self._holding = 0  # the host holds a nonzero setpoint: its silence is a fault
         self._ramp_sp_q12 = -1  # >= 0 while the comm-timeout ramp runs
         self._center = 0  # the operating point an excitation started from
-        self._return_mode = MODE_IDLE
+        self._return_mode = _MODE_IDLE
         # the mailbox: `post` writes it (values first, req last), the control step empties it
         self.req = 0
         self._req_vals = ()  # type: tuple
@@ -154,11 +154,11 @@ class App:
 
     def testing(self):
         """1 while an excitation or the relay test runs."""
-        return 1 if self.mode == MODE_EXCITE or self.mode == MODE_RELAY else 0
+        return 1 if self.mode == _MODE_EXCITE or self.mode == _MODE_RELAY else 0
 
     def speed_held(self):
         """1 while the loop holds a nonzero setpoint: an operating point for a trial or relay."""
-        return 1 if self.mode == MODE_SPEED and self.target_q4 > 0 else 0
+        return 1 if self.mode == _MODE_SPEED and self.target_q4 > 0 else 0
 
     def stream(self, mode, n):
         """Stream telemetry (protocol.STREAM_*) every `n` control steps."""
@@ -203,25 +203,25 @@ class App:
     def _on_cut(self, faults):
         mode = self.mode
         if faults & FAULT_ESTOP:
-            if mode != MODE_ESTOP:
+            if mode != _MODE_ESTOP:
                 self._end_test()
                 self._idle()
-                self.mode = MODE_ESTOP
+                self.mode = _MODE_ESTOP
         elif faults & BLOCKING:
-            if mode != MODE_IDLE:
+            if mode != _MODE_IDLE:
                 self._end_test()
                 self._idle()
-        elif mode == MODE_EXCITE or mode == MODE_RELAY:
+        elif mode == _MODE_EXCITE or mode == _MODE_RELAY:
             self._end_test()  # brake or over-speed: the test is void, back where it came from
 
     def _mode_duty(self, rpm, cut):
         mode = self.mode
-        if mode == MODE_SPEED:
+        if mode == _MODE_SPEED:
             return self._speed(rpm, cut)
-        if (mode == MODE_EXCITE or mode == MODE_RELAY) and self.fs.comm_lost():
+        if (mode == _MODE_EXCITE or mode == _MODE_RELAY) and self.fs.comm_lost():
             self._comm_timeout()  # the host went silent during a test: idle, duty 0
             return 0
-        if mode == MODE_EXCITE:
+        if mode == _MODE_EXCITE:
             off = self._gen.step()
             if self._gen.done:
                 self._end_test()
@@ -235,10 +235,10 @@ class App:
                 self.pid.reset(rpm, 0)
                 return 0
             return self.pid.step(sp, rpm)
-        if mode == MODE_RELAY:
+        if mode == _MODE_RELAY:
             r = self.relay
             duty = r.step(rpm)
-            if r.state != RELAY_RUNNING:
+            if not r.running():
                 self._end_test()
                 self.pid.reset(rpm, r.bias_q27)  # from the operating point, not a relay edge
                 return self._mode_duty(rpm, cut)
@@ -248,11 +248,11 @@ class App:
 
     def _speed(self, rpm, cut):
         trial = self.trial
-        if trial.state == TRIAL_RUNNING:
+        if trial.running():
             why = trial.check(self.target_q4 - rpm, self.duty_q27, self.fs.duty_max_q27,
                               self.faults(), self.fs.comm_lost())
             if why:
-                self._revert(why)
+                self._restore(trial.stop(why))
         if self._holding and self.fs.comm_lost():
             self._comm_timeout()
         if self._ramp_sp_q12 >= 0:
@@ -277,29 +277,29 @@ class App:
         """The host went silent: a held setpoint ramps to 0, a test ends in idle at once."""
         self.fs.faults |= FAULT_COMM_TIMEOUT
         self._new_conn()
-        if self.mode == MODE_SPEED:
+        if self.mode == _MODE_SPEED:
             self._holding = 0  # ramp the host's setpoint down to 0
             self._ramp_sp_q12 = self.target_q4 << SP_SHIFT
-        elif self.mode == MODE_EXCITE or self.mode == MODE_RELAY:
+        elif self.mode == _MODE_EXCITE or self.mode == _MODE_RELAY:
             self._idle()
 
     def _new_conn(self):
         """The motor comes to rest: commands made before now are stale (protocol.E_STALE)."""
         self.conn_id = (self.conn_id + 1) & 0xFFFF
 
-    def _revert(self, reason):
-        """End a running trial: the gains that ran before it come back, bumplessly; after a
-        limit cycle or an excursion, from the duty that held the speed before the trial."""
-        how = self.trial.stop(reason)
+    def _restore(self, how):
+        """After a trial ended (`Trial.stop`'s `how`): the gains that ran before it come back,
+        bumplessly (1); after a limit cycle or an excursion, from the duty that held the speed
+        before the trial (2); nothing to do (0)."""
         if how == 2:
             self.pid.reset(self.rpm_q4, self.trial.duty_q27)
         if how:
             self.pid.stage(self.trial.fallback)
 
     def _idle(self):
-        self._revert(R_STOPPED)  # untried gains never outlive the run they were tried in
+        self._restore(self.trial.stop())  # untried gains never outlive the run they ran in
         self._new_conn()
-        self.mode = MODE_IDLE
+        self.mode = _MODE_IDLE
         self.target_q4 = 0
         self.setpoint_q4 = 0
         self._holding = 0
@@ -307,11 +307,11 @@ class App:
 
     def _end_test(self):
         mode = self.mode
-        if mode != MODE_EXCITE and mode != MODE_RELAY:
+        if mode != _MODE_EXCITE and mode != _MODE_RELAY:
             return
         self._new_conn()
-        if self._return_mode == MODE_SPEED:
-            self.mode = MODE_SPEED
+        if self._return_mode == _MODE_SPEED:
+            self.mode = _MODE_SPEED
             self.setpoint_q4 = self.target_q4
             self.pid.reset(self.rpm_q4, self.duty_q27)  # the host's silence counts on
         else:
@@ -333,7 +333,7 @@ class App:
         faults = self.fs.faults | self.svc_faults
         if self._stream == p.STREAM_EXT:
             pid = self.pid
-            closed = self.mode == MODE_SPEED or (self.mode == MODE_EXCITE and not self._gen_duty)
+            closed = self.mode == _MODE_SPEED or (self.mode == _MODE_EXCITE and not self._gen_duty)
             n = p.encode_telemetry_ext_into(buf, seq, now_us, self.setpoint_q4, rpm, duty, faults,
                                             pid.p_q27 if closed else 0,
                                             pid.i_q27 if closed else 0,
@@ -354,7 +354,7 @@ class App:
         if ftype == p.T_CLEAR_FAULTS:
             self.hall.clear_fault()
             self.req_out = self.fs.clear(self.board.brake_pressed())
-            if mode == MODE_ESTOP:
+            if mode == _MODE_ESTOP:
                 self._idle()
             return 0
         if ftype == p.T_STOP:
@@ -365,12 +365,12 @@ class App:
         # before T_REPL too the motor stops (the main loop leaves after the ACK)
         if ftype == p.T_REPL or (ftype == p.T_SET_SETPOINT and v[0] == 0):
             self._end_test()
-            if mode != MODE_ESTOP:
+            if mode != _MODE_ESTOP:
                 self._idle()
             return 0
         if self.fs.faults & BLOCKING:
             return p.E_FAULT_ACTIVE
-        if mode == MODE_EXCITE or mode == MODE_RELAY:
+        if mode == _MODE_EXCITE or mode == _MODE_RELAY:
             return p.E_BUSY
         if stale_field(ftype, v, self.conn_id) >= 0:
             self.req_field = len(v) - 1
@@ -379,27 +379,25 @@ class App:
             self._set_setpoint(v[0], rpm)
             return 0
         if ftype == p.T_KEEP:
-            if self.trial.state != TRIAL_RUNNING:
+            how = self.trial.keep(v[0])
+            if how < 0:
                 return p.E_NO_TRIAL
-            if v[0]:
-                self.trial.keep()
-            else:
-                self._revert(R_HOST)
+            self._restore(how)
             return 0
-        if self.trial.state == TRIAL_RUNNING:
+        if self.trial.running():
             return p.E_BUSY  # one thing at a time: the trial's verdict first
         if ftype == p.T_TRIAL:
-            if mode != MODE_SPEED or self.target_q4 <= 0:
+            if mode != _MODE_SPEED or self.target_q4 <= 0:
                 return p.E_OUT_OF_RANGE  # no speed held to try the gains at
             self.pid.stage(v[0])
             self.trial.start(v[1], v[2], v[3], v[4], self.faults(), self.duty_q27)
             return 0
         self._return_mode = mode
         if ftype == p.T_RELAY:
-            if mode != MODE_SPEED:
+            if mode != _MODE_SPEED:
                 return p.E_OUT_OF_RANGE  # no operating point
             self.relay.start(self.target_q4, rpm, self.duty_q27)
-            self.mode = MODE_RELAY
+            self.mode = _MODE_RELAY
             return 0
         # step, prbs, chirp: the generator was configured by the main loop
         self._gen = self.generator(ftype)
@@ -408,18 +406,18 @@ class App:
             self._center = self.duty_q27
         else:
             self._center = self.target_q4
-            if mode == MODE_IDLE:
+            if mode == _MODE_IDLE:
                 self.pid.reset(rpm, 0)
         self._gen.start()
-        self.mode = MODE_EXCITE
+        self.mode = _MODE_EXCITE
         return 0
 
     def _set_setpoint(self, setpoint_q4, rpm):
-        if self.mode == MODE_IDLE:
+        if self.mode == _MODE_IDLE:
             if setpoint_q4 == 0:
                 return
             self.pid.reset(rpm, 0)
-            self.mode = MODE_SPEED
+            self.mode = _MODE_SPEED
         self.target_q4 = setpoint_q4
         self._ramp_sp_q12 = -1
         self._holding = 1 if setpoint_q4 else 0

@@ -32,13 +32,13 @@ _HALF_TURN = const(0x10000000)  # the increment limit: below the Nyquist frequen
 _TAPS = (0, 0, 0, 0x6, 0xC, 0x14, 0x30, 0x60, 0xB8, 0x110, 0x240, 0x500, 0xE08, 0x1C80,
          0x3802, 0x6000, 0xD008)
 
-# Relay test states
-RELAY_IDLE = const(0)
-RELAY_RUNNING = const(1)
-RELAY_DONE = const(2)
-RELAY_ABORT_OVERSPEED = const(3)
-RELAY_ABORT_TIMEOUT = const(4)
-RELAY_ABORT_AMPLITUDE = const(5)
+# Relay test states: the relay_result reply's `state` byte (named in firmware/protocol_host.py)
+_RELAY_IDLE = const(0)
+_RELAY_RUNNING = const(1)
+_RELAY_DONE = const(2)
+_RELAY_ABORT_OVERSPEED = const(3)
+_RELAY_ABORT_TIMEOUT = const(4)
+_RELAY_ABORT_AMPLITUDE = const(5)
 _SETTLE_SWITCHES = const(8)  # relay switches ignored as the start transient (4 cycles)
 _RPM_LIMIT = const(0x7FFF)
 
@@ -206,15 +206,15 @@ class Relay:
     still grows over its first cycles) it measures `cycles` full
     oscillations, from one switch up to the next: the time high and low (in
     control periods) and the peak-to-peak rpm of each cycle.  `result()` gives
-    these raw sums for the wire (the host's relay_result reply), `ultimate()`
-    Ku and Pu from them (`relay_ultimate`).  Aborts on over-speed, on
+    these raw sums for the wire (the host's relay_result reply; the host computes Ku
+    and Pu from them, firmware/protocol_host.py `relay_ultimate`).  Aborts on over-speed, on
     |setpoint - rpm| above the amplitude limit, and on the timeout; `state` says
     which.  The period's resolution is one control period over `cycles`: the
     sums are exact integers, so more cycles resolve it finer.
     """
 
     def __init__(self):
-        self.state = RELAY_IDLE
+        self.state = _RELAY_IDLE
         self.configure(1, 0, 1, 1, _RPM_LIMIT, _RPM_LIMIT)
         self.setpoint_q4 = 0
         self.bias_q27 = 0  # what step() returns until start()
@@ -257,11 +257,15 @@ class Relay:
         self.low_steps = 0
         self.pp_sum_q4 = 0
         self.cycles_done = 0
-        self.state = RELAY_RUNNING
+        self.state = _RELAY_RUNNING
+
+    def running(self):
+        """1 while the relay test runs."""
+        return 1 if self.state == _RELAY_RUNNING else 0
 
     def step(self, rpm_q4):
         """One period: the measured speed -> the duty to apply (bias once finished)."""
-        if self.state != RELAY_RUNNING:
+        if self.state != _RELAY_RUNNING:
             return self.bias_q27
         self._steps += 1
         self._since += 1
@@ -272,16 +276,16 @@ class Relay:
         e = self.setpoint_q4 - rpm_q4
         a = rpm_q4 if rpm_q4 >= 0 else -rpm_q4
         if a > self.overspeed_q4:
-            self.state = RELAY_ABORT_OVERSPEED
+            self.state = _RELAY_ABORT_OVERSPEED
         elif e > self.limit_q4 or e < -self.limit_q4:
-            self.state = RELAY_ABORT_AMPLITUDE
+            self.state = _RELAY_ABORT_AMPLITUDE
         elif self._steps > self.timeout_steps:
-            self.state = RELAY_ABORT_TIMEOUT
+            self.state = _RELAY_ABORT_TIMEOUT
         elif self._high and e < -self.hyst_q4:
             self._switch(0, rpm_q4)
         elif not self._high and e > self.hyst_q4:
             self._switch(1, rpm_q4)
-        if self.state != RELAY_RUNNING:
+        if self.state != _RELAY_RUNNING:
             return self.bias_q27
         return self.bias_q27 + self.amp_q27 if self._high else self.bias_q27 - self.amp_q27
 
@@ -293,7 +297,7 @@ class Relay:
                 self.pp_sum_q4 += self._max_q4 - self._min_q4
                 self.cycles_done += 1
                 if self.cycles_done >= self.cycles:
-                    self.state = RELAY_DONE
+                    self.state = _RELAY_DONE
             else:
                 self.high_steps += self._since
         if high:
@@ -304,37 +308,10 @@ class Relay:
         self._high = high
         self._since = 0
 
-    # -- results: main loop only (allocate; floats) --
+    # -- the result: main loop only (allocates) --
 
     def result(self):
         """(state, cycles, amplitude duty_q15, hysteresis rpm_q4, high_steps, low_steps,
         pp_sum rpm_q4): the raw measurement, as protocol.REPLY[T_RELAY_RESULT] sends it."""
         return (self.state, self.cycles_done, self.amp_q27 >> 12, self.hyst_q4,
                 self.high_steps, self.low_steps, self.pp_sum_q4)
-
-    def ultimate(self, period_us):
-        """(Ku in duty/rpm, Pu in s) from the measured cycles; None before the first one."""
-        return relay_ultimate(self.result(), period_us)
-
-
-def describing_ku(d, a, eps):
-    """Ku from the describing function of a relay of amplitude d with hysteresis eps, for an
-    oscillation of amplitude a: 4 d / (pi sqrt(a**2 - eps**2)) (4 d / (pi a) when eps is 0);
-    None when a <= eps (no estimate: the hysteresis, not the loop, set the amplitude)."""
-    if a <= eps:
-        return None
-    return 4 * d / (3.141592653589793 * (a * a - eps * eps) ** 0.5)
-
-
-def relay_ultimate(result, period_us):
-    """(Ku in duty/rpm, Pu in s) from a `Relay.result()` tuple: the board's own estimate (the
-    host computes it from the relay_result reply); None without a cycle or an amplitude above
-    the hysteresis."""
-    cycles = result[1]
-    if not cycles or not result[6]:
-        return None
-    a_rpm = result[6] / (2 * 16 * cycles)
-    ku = describing_ku(result[2] / 32768, a_rpm, result[3] / 16)
-    if ku is None:
-        return None
-    return ku, (result[4] + result[5]) * period_us / (1e6 * cycles)

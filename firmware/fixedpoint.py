@@ -1,7 +1,8 @@
 """The fixed-point scales shared by the firmware, the wire format and the host.
 
-One definition of each scale.  Every quantity the control core handles is an
-integer ``x_qN`` meaning ``x / 2**N`` in the unit its name carries:
+One definition of each scale (the float conversions, host-only, are in
+firmware/fixedpoint_host.py).  Every quantity the control core handles is an integer ``x_qN``
+meaning ``x / 2**N`` in the unit its name carries:
 
     rpm_q4      rpm                  1/16 rpm resolution, |rpm| < 2048
     duty_q27    duty fraction (0..1) 2**27 is full duty
@@ -40,32 +41,6 @@ KD_MAX = const(1)  # duty s / rpm
 # Control rate: the period must be a whole number of microseconds.
 RATE_MIN_HZ = const(50)
 RATE_MAX_HZ = const(1000)
-
-
-def rpm_to_q4(rpm):
-    """rpm (float) -> rpm_q4, rounded to nearest."""
-    return int(round(rpm * RPM_ONE))
-
-
-def q4_to_rpm(rpm_q4):
-    return rpm_q4 / RPM_ONE
-
-
-def gain_to_q23(gain):
-    """A gain in physical units (see module doc) -> its q23 integer."""
-    return int(round(gain * (1 << GAIN_Q)))
-
-
-def q23_to_gain(gain_q23):
-    return gain_q23 / (1 << GAIN_Q)
-
-
-def duty_to_q27(duty):
-    return int(round(duty * DUTY_ONE))
-
-
-def q27_to_duty(duty_q27):
-    return duty_q27 / DUTY_ONE
 
 
 def q27_to_u16(duty_q27):

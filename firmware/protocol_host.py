@@ -1,8 +1,10 @@
 """The wire format as the host uses it: all of `firmware.protocol`, and what only the host needs.
 
-The names of message types and errors, the command packer, the reply unpacker and the
-reference COBS coder run on the host (and in the tests, under MicroPython too), never on the
-board: `host flash` does not copy this file (host/board/flash.py HOST_ONLY) and firmware/manifest.py
+The names of message types, errors and of the codes the board keeps private (modes, trial and
+relay states), the command packer, the reply unpacker, the relay's Ku and Pu from its reply and
+the reference COBS coder run on the host (and in the tests, under MicroPython too), never on the
+board: `host flash` does not copy this file (host/board/flash.py HOST_ONLY) and
+firmware/manifest.py
 does not freeze it, so they cost the board's heap nothing (docs/firmware.md, "RAM"). Host code
 imports this module in place of `firmware.protocol`:
 
@@ -11,6 +13,7 @@ imports this module in place of `firmware.protocol`:
 
 import struct
 
+from firmware.fixedpoint import RPM_ONE
 from firmware.protocol import *  # noqa: F403  (re-exported: one import for the host)
 from firmware.protocol import (
     E_BUSY,
@@ -122,6 +125,58 @@ def unpack_reply(command, payload):
     if len(payload) != 1 + (struct.calcsize(fmt) if fmt else 0):
         raise ValueError("ACK of wrong length")
     return unpack(fmt, payload, 1)
+
+
+# The status reply's `mode` byte (firmware/app.py keeps them private)
+MODE_IDLE = 0  # duty 0, waiting for a setpoint or a test
+MODE_SPEED = 1  # closed-loop speed control at the setpoint
+MODE_EXCITE = 2  # a step, PRBS or chirp (open loop on duty, or closed loop on setpoint)
+MODE_RELAY = 3  # the relay test around the setpoint
+MODE_ESTOP = 4  # emergency stop latched: duty 0 until clear_faults
+# The status reply's `trial` byte and `trial_reason` (firmware/trial.py has what each means)
+TRIAL_NONE = 0
+TRIAL_RUNNING = 1
+TRIAL_KEPT = 2
+TRIAL_REVERTED = 3
+R_NONE = 0
+R_TIMEOUT = 1
+R_OSCILLATION = 2
+R_GROWING = 3
+R_CHATTER = 4
+R_EXCURSION = 5
+R_FAULT = 6
+R_SILENCE = 7
+R_STOPPED = 8
+R_HOST = 9
+# The relay_result reply's `state` byte (firmware/excite.py's Relay)
+RELAY_IDLE = 0
+RELAY_RUNNING = 1
+RELAY_DONE = 2
+RELAY_ABORT_OVERSPEED = 3
+RELAY_ABORT_TIMEOUT = 4
+RELAY_ABORT_AMPLITUDE = 5
+
+
+def describing_ku(d, a, eps):
+    """Ku from the describing function of a relay of amplitude d with hysteresis eps, for an
+    oscillation of amplitude a: 4 d / (pi sqrt(a**2 - eps**2)) (4 d / (pi a) when eps is 0);
+    None when a <= eps (no estimate: the hysteresis, not the loop, set the amplitude)."""
+    if a <= eps:
+        return None
+    return 4 * d / (3.141592653589793 * (a * a - eps * eps) ** 0.5)
+
+
+def relay_ultimate(result, period_us):
+    """(Ku in duty/rpm, Pu in s) from a relay_result reply (`Relay.result()` on the board), for
+    a control period of `period_us`; None without a cycle or an amplitude above the hysteresis."""
+    cycles = result[1]
+    if not cycles or not result[6]:
+        return None
+    a_rpm = result[6] / (2 * RPM_ONE * cycles)  # half the mean peak-to-peak
+    ku = describing_ku(result[2] / 32768, a_rpm, result[3] / RPM_ONE)  # duty x 2**15
+    if ku is None:
+        return None
+    return ku, (result[4] + result[5]) * period_us / (1e6 * cycles)
 
 
 def telemetry_duty(duty_faults):

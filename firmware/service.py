@@ -23,7 +23,6 @@ from firmware.pid import step_coefficients
 from firmware.protocol import FAULT_STORE, FAULT_WATCHDOG, stale_field
 from firmware.store import CORRUPT, LOADED, REFUSED, GainStore
 from firmware.ticks import ticks_diff
-from firmware.trial import TRIAL_RUNNING
 from firmware.version import MAJOR, MINOR, PATCH
 
 _RETRY_US = const(2_000_000)  # a repeated (seq, type, payload) within this is a retry
@@ -180,7 +179,7 @@ class Service:
         if ftype == p.T_RELAY_RESULT:  # the last relay test's sums (state: running, done, ...)
             return -1, p.pack_ack(ftype, seq, app.relay.result())
         if ftype == p.T_SET_GAINS:
-            if app.trial.state == TRIAL_RUNNING:  # the trial's fallback would be lost
+            if app.trial.running():  # the trial's fallback would be lost
                 return -1, p.pack_nak(ftype, seq, p.E_BUSY)
             return self._set_gains(ftype, seq, values)
         if ftype == p.T_KEEP:
@@ -238,7 +237,7 @@ class Service:
             return p.E_FAULT_ACTIVE
         if app.testing():
             return p.E_BUSY
-        if ftype != p.T_SET_SETPOINT and app.trial.state == TRIAL_RUNNING:
+        if ftype != p.T_SET_SETPOINT and app.trial.running():
             return p.E_BUSY  # the trial's verdict first
         return 0
 

@@ -5,41 +5,45 @@ The application stages the trial gains and keeps the running ones as the fallbac
 control step).  Every control step while a trial runs, `check` looks at the speed error and the
 duty and returns a reason to revert, or 0:
 
-    R_TIMEOUT      the window ended without a KEEP from the host
-    R_OSCILLATION  a limit cycle: `_CROSSINGS` sign changes of the error, each half-cycle
+    _R_TIMEOUT      the window ended without a KEEP from the host
+    _R_OSCILLATION  a limit cycle: `_CROSSINGS` sign changes of the error, each half-cycle
                    beyond the noise band, within `osc_steps`
-    R_GROWING      a growing envelope: `_GROWTHS` half-cycle peaks in a row, each 1/8 above
+    _R_GROWING      a growing envelope: `_GROWTHS` half-cycle peaks in a row, each 1/8 above
                    the one before
-    R_CHATTER      the duty flipping between 0 and its limit `_FLIPS` times within `osc_steps`
-    R_EXCURSION    the error beyond the trial's limit
-    R_FAULT        any fault flag raised during the trial
-    R_SILENCE      the host went silent (its KEEP can never come)
-    R_STOPPED      the loop stopped (a stop, e-stop or test): the gains were not proven
-    R_HOST         the host reverted them (its step missed the prediction)
+    _R_CHATTER      the duty flipping between 0 and its limit `_FLIPS` times within `osc_steps`
+    _R_EXCURSION    the error beyond the trial's limit
+    _R_FAULT        any fault flag raised during the trial
+    _R_SILENCE      the host went silent (its KEEP can never come)
+    _R_STOPPED      the loop stopped (a stop, e-stop or test): the gains were not proven
+    _R_HOST         the host reverted them (its step missed the prediction)
 
 Integer-only and allocation-free (it runs in the control step); every value stays small.
+The states and reasons are the status reply's `trial` and `trial_reason` bytes; the board keeps
+them private (no name in its heap), firmware/protocol_host.py names them for the host.
 """
 
 from array import array
 
 from firmware.fixedpoint import const
 
-TRIAL_NONE = const(0)
-TRIAL_RUNNING = const(1)
-TRIAL_KEPT = const(2)
-TRIAL_REVERTED = const(3)
+# the states
+_TRIAL_NONE = const(0)
+_TRIAL_RUNNING = const(1)
+_TRIAL_KEPT = const(2)
+_TRIAL_REVERTED = const(3)
 
-R_NONE = const(0)
-R_TIMEOUT = const(1)
-R_OSCILLATION = const(2)
-R_GROWING = const(3)
-R_CHATTER = const(4)
-R_EXCURSION = const(5)
-R_FAULT = const(6)
-R_SILENCE = const(7)
-R_STOPPED = const(8)
-R_HOST = const(9)
-_MISBEHAVED = const(5)  # reasons R_OSCILLATION .. R_EXCURSION: the loop itself went wrong
+# the reasons (docstring)
+_R_NONE = const(0)
+_R_TIMEOUT = const(1)
+_R_OSCILLATION = const(2)
+_R_GROWING = const(3)
+_R_CHATTER = const(4)
+_R_EXCURSION = const(5)
+_R_FAULT = const(6)
+_R_SILENCE = const(7)
+_R_STOPPED = const(8)
+_R_HOST = const(9)
+_MISBEHAVED = const(5)  # reasons _R_OSCILLATION .. _R_EXCURSION: the loop itself went wrong
 
 _CROSSINGS = const(6)  # three periods of a limit cycle
 _GROWTHS = const(3)
@@ -72,8 +76,8 @@ class Trial:
             raise ValueError("osc_steps")  # 1..2**30-1
         self.osc_steps = osc_steps
         self._s = array("i", [0] * _N_STATE)
-        self.state = TRIAL_NONE
-        self.reason = R_NONE
+        self.state = _TRIAL_NONE
+        self.reason = _R_NONE
         self.fallback = None  # the running gains' coefficients, restored on a revert
         self.duty_q27 = 0  # the duty that held the speed when the trial began
         self.steps = 0  # control steps the last trial ran
@@ -95,30 +99,38 @@ class Trial:
         s[_FAULTS] = faults
         self.steps = 0
         self.peak_q4 = 0
-        self.reason = R_NONE
-        self.state = TRIAL_RUNNING
+        self.reason = _R_NONE
+        self.state = _TRIAL_RUNNING
 
-    def keep(self):
-        """The host accepts the trial gains: 1 if a trial was running, else 0."""
-        if self.state != TRIAL_RUNNING:
-            return 0
-        self.state = TRIAL_KEPT
-        return 1
+    def running(self):
+        """1 while a trial runs."""
+        return 1 if self.state == _TRIAL_RUNNING else 0
 
-    def stop(self, reason):
-        """End a running trial with ``reason``: 0 if none ran; else 1 to restore the fallback
-        bumplessly, or 2 to restore it from the duty that held the speed before the trial
-        (the loop misbehaved: its state is no place to continue from)."""
-        if self.state != TRIAL_RUNNING:
+    def keep(self, kept):
+        """The host's verdict on the running trial: kept (1), or reverted now (0, R_HOST).
+        -1 if no trial was running; else what `stop` returns (0 when kept)."""
+        if self.state != _TRIAL_RUNNING:
+            return -1
+        if kept:
+            self.state = _TRIAL_KEPT
             return 0
-        self.state = TRIAL_REVERTED
+        return self.stop(_R_HOST)
+
+    def stop(self, reason=_R_STOPPED):
+        """End a running trial with ``reason`` (by default R_STOPPED: the loop stopped): 0 if
+        none ran; else 1 to restore the fallback bumplessly, or 2 to restore it from the duty
+        that held the speed before the trial (the loop misbehaved: its state is no place to
+        continue from)."""
+        if self.state != _TRIAL_RUNNING:
+            return 0
+        self.state = _TRIAL_REVERTED
         self.reason = reason
-        return 2 if R_OSCILLATION <= reason <= _MISBEHAVED else 1
+        return 2 if _R_OSCILLATION <= reason <= _MISBEHAVED else 1
 
     def check(self, e_q4, duty_q27, duty_max_q27, faults, comm_lost):
-        """One step of a running trial: the reason to revert now, or R_NONE."""
-        if self.state != TRIAL_RUNNING:
-            return R_NONE
+        """One step of a running trial: the reason to revert now, or _R_NONE."""
+        if self.state != _TRIAL_RUNNING:
+            return _R_NONE
         s = self._s
         n = self.steps + 1
         self.steps = n
@@ -126,23 +138,23 @@ class Trial:
         if a > self.peak_q4:
             self.peak_q4 = a
         if faults & ~s[_FAULTS]:
-            return R_FAULT
+            return _R_FAULT
         if comm_lost:
-            return R_SILENCE
+            return _R_SILENCE
         if a > s[_LIMIT]:
-            return R_EXCURSION
+            return _R_EXCURSION
         if a > s[_BAND]:
             side = 1 if e_q4 > 0 else -1
             if side != s[_SIDE]:
                 if s[_SIDE]:  # a half-cycle ends: count the crossing, compare its peak
                     if _recent(s, _CROSS, _CROSSINGS, s[_N_CROSS], n, self.osc_steps):
-                        return R_OSCILLATION
+                        return _R_OSCILLATION
                     s[_N_CROSS] += 1
                     peak = s[_PEAK]
                     if s[_PREV_PEAK] and peak * 8 > s[_PREV_PEAK] * 9:
                         s[_GROW] += 1
                         if s[_GROW] >= _GROWTHS:
-                            return R_GROWING
+                            return _R_GROWING
                     else:
                         s[_GROW] = 0
                     s[_PREV_PEAK] = peak
@@ -154,12 +166,12 @@ class Trial:
         if sat and sat != s[_SAT]:
             if s[_SAT]:
                 if _recent(s, _FLIP, _FLIPS, s[_N_FLIPS], n, self.osc_steps):
-                    return R_CHATTER
+                    return _R_CHATTER
                 s[_N_FLIPS] += 1
             s[_SAT] = sat
         if n >= s[_WINDOW]:
-            return R_TIMEOUT
-        return R_NONE
+            return _R_TIMEOUT
+        return _R_NONE
 
 
 def _recent(s, at, size, count, n, span):

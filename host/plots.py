@@ -124,7 +124,7 @@ def demo_bode(out: pathlib.Path, gains: dict, methods: list[str]) -> None:
     """The loop gain L = C(z) z^-1 G(z) of each method, as the tuner models it."""
     import numpy as np
 
-    from firmware.fixedpoint import gain_to_q23
+    from firmware.fixedpoint_host import gain_to_q23
     from firmware.pid import coefficients
     from host.files.modelfile import read_model
     from host.tuning import discrete

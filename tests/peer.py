@@ -29,8 +29,8 @@ import time
 import tty
 
 from firmware import protocol_host as p
-from firmware.app import Config
-from firmware.excite import RELAY_IDLE, RELAY_RUNNING, Relay
+from firmware.config import Config
+from firmware.excite import Relay
 from firmware.fixedpoint import DUTY_ONE, RPM_ONE
 from tests.fakeport import BANNER, micropython_repl
 
@@ -207,10 +207,10 @@ class Peer:
         return ex["out"]
 
     def _relay(self) -> int:
-        if self.relay.state == RELAY_IDLE:  # relay mode set by a test (a busy board): hold
+        if self.relay.state == p.RELAY_IDLE:  # relay mode set by a test (a busy board): hold
             return self._duty_q27
         duty = self.relay.step(self.rpm_q4)
-        if self.relay.state != RELAY_RUNNING:
+        if not self.relay.running():
             self.mode = "closed"
         return min(DUTY_ONE, max(0, duty))
 
@@ -362,7 +362,7 @@ class Peer:
         elif ftype == p.T_COUNTERS:
             reply = (0,) * len(p.FAILSAFE_COUNTERS)
         elif ftype == p.T_CONFIG:
-            from firmware.app import Config
+            from firmware.config import Config
 
             cfg = Config()
             reply = tuple(cfg.hall_timeout_us // 1000 if name == "hall_timeout_ms"

@@ -21,7 +21,7 @@ import subprocess
 import pytest
 
 from firmware import protocol_host as p
-from firmware.fixedpoint import gain_to_q23, rpm_to_q4
+from firmware.fixedpoint_host import gain_to_q23, rpm_to_q4
 from firmware.hall import FORWARD_SEQUENCE
 from hil_sim.firmware_proc import find_micropython
 from host.board import flash
@@ -160,9 +160,9 @@ def test_the_frozen_manifest_holds_what_host_flash_copies(board):
 
 
 BUDGET = 48 * 1024  # bytes resident on a 32-bit board, firmware and board modules (issue 17)
-# What the firmware keeps today (bench ram: rp2 48 496, esp32 48 224 B) and a little: a change
+# What the firmware keeps today (bench ram: rp2 47 232, esp32 46 848 B) and a little: a change
 # that adds more than this is seen here even while it stays inside the budget.
-CEILING = 48_496 + 512
+CEILING = 47_232 + 512
 
 
 def _resident(board, tmp_path) -> dict:

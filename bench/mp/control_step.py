@@ -6,7 +6,7 @@ Prints one line ``@@bench <name> <us_per_step> <bytes_per_step>`` per case.
 import gc
 import time
 
-from firmware.fixedpoint import gain_to_q23, rpm_to_q4
+from firmware.fixedpoint_host import gain_to_q23, rpm_to_q4
 from firmware.hall import FORWARD_SEQUENCE, HallRpm
 from firmware.pid import Pid
 from float_pid import FloatPid

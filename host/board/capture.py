@@ -17,7 +17,7 @@ from datetime import timezone
 import click
 
 from firmware import protocol_host as protocol
-from firmware.fixedpoint import q23_to_gain
+from firmware.fixedpoint_host import q23_to_gain
 from host.board import link as linkmod
 from host.board import telemetry
 from host.errors import DataLost, HostError

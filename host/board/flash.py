@@ -33,7 +33,8 @@ from host.board import link as linkmod
 from host.errors import HostError
 
 FIRMWARE_SRC = pathlib.Path(firmware.__file__).resolve().parent
-HOST_ONLY = ("main.py", "manifest.py", "protocol_host.py")  # not in /firmware (docs: RAM)
+# not in /firmware (docs/firmware.md, "RAM")
+HOST_ONLY = ("main.py", "manifest.py", "protocol_host.py", "fixedpoint_host.py")
 MARCH = {"rp2": "armv6m", "esp32": "xtensawin"}
 MPY_QUERY = "getattr(__import__('sys').implementation, '_mpy', 0)"  # 0: older than 1.19
 BOOT_TIMEOUT_S = 20.0  # USB re-enumeration and MicroPython's boot

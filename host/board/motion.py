@@ -16,8 +16,9 @@ from collections.abc import Callable
 from typing import NamedTuple
 
 from firmware import protocol_host as p
-from firmware.app import MODE_ESTOP, MODE_EXCITE, MODE_IDLE, MODE_RELAY, MODE_SPEED
-from firmware.fixedpoint import RPM_ONE, rpm_to_q4
+from firmware.fixedpoint import RPM_ONE
+from firmware.fixedpoint_host import rpm_to_q4
+from firmware.protocol_host import MODE_ESTOP, MODE_EXCITE, MODE_IDLE, MODE_RELAY, MODE_SPEED
 from host import faults
 from host.board import link as linkmod
 from host.board import telemetry
@@ -39,7 +40,7 @@ class Live(NamedTuple):
 
 
 def board_config(lnk: linkmod.Link) -> dict[str, int]:
-    """The board's limits and failsafe settings (``firmware/app.py``'s Config)."""
+    """The board's limits and failsafe settings (``firmware/config.py``'s Config)."""
     return dict(zip(p.CONFIG_FIELDS, lnk.request(p.T_CONFIG), strict=True))
 
 

@@ -19,7 +19,7 @@ import math
 from collections import deque
 
 from firmware import protocol_host as protocol
-from firmware.fixedpoint import rpm_to_q4
+from firmware.fixedpoint_host import rpm_to_q4
 from host.board import capture
 from host.board import link as linkmod
 from host.board.telemetry import Row

@@ -4,7 +4,7 @@ In closed loop at ``--setpoint-rpm`` the firmware's relay (``T_RELAY``) switches
 between bias +- d on the sign of the speed error, with a hysteresis eps (by default three times
 the speed's largest sample-to-sample change at the operating point, at least 0.25 rpm); the
 speed then oscillates near the loop's phase crossover.  The board measures
-`firmware.app.Config`'s ``relay_cycles`` cycles after its start transient and ends the relay.
+`firmware.config.Config`'s ``relay_cycles`` cycles after its start transient and ends the relay.
 The host records the test with the capture engine and measures each cycle itself, between upward
 crossings of the setpoint interpolated between samples (`host.tuning.zn.relay_cycles`): a control
 period is ~5 % of the bench motor's period, so whole samples would jitter the period by that
@@ -35,9 +35,8 @@ import math
 
 import click
 
-from firmware import excite
 from firmware import protocol_host as protocol
-from firmware.app import Config, duty_limits_q27
+from firmware.config import Config, duty_limits_q27
 from firmware.fixedpoint import DUTY_ONE, RPM_ONE
 from firmware.pid import period_us
 from host import faults
@@ -57,15 +56,15 @@ RESOLUTION_STEPS = 16  # an oscillation within this many resolution steps is war
 STOPPING_FAULTS = protocol.FAULT_ESTOP | protocol.FAULT_HALL | protocol.FAULT_BRAKE
 METHOD = "relay-zn"
 BOARD_ABORTS = {
-    excite.RELAY_ABORT_OVERSPEED: "over-speed",
-    excite.RELAY_ABORT_TIMEOUT: "no oscillation of its cycles within its timeout",
-    excite.RELAY_ABORT_AMPLITUDE: "the speed left the setpoint by more than its limit",
+    protocol.RELAY_ABORT_OVERSPEED: "over-speed",
+    protocol.RELAY_ABORT_TIMEOUT: "no oscillation of its cycles within its timeout",
+    protocol.RELAY_ABORT_AMPLITUDE: "the speed left the setpoint by more than its limit",
 }
 
 
 def end_rows(d: float, rate_hz: int) -> int:
     """Rows of duty within d/2 of the bias that mean the relay has ended: 3 more than a switch
-    spends there while the firmware's duty slew (`firmware.app.Config`) ramps it."""
+    spends there while the firmware's duty slew (`firmware.config.Config`) ramps it."""
     cfg = Config()
     slew = duty_limits_q27(cfg.duty_max_pct, cfg.duty_slew_pct_per_s, rate_hz)[1] / DUTY_ONE
     return 3 + math.ceil(d / slew)
@@ -144,7 +143,7 @@ def board_estimate(lnk: linkmod.Link, rate_hz: int) -> dict:
     out = {"state": res["state"], "cycles": res["cycles"],
            "amplitude_rpm": res["pp_sum_rpm_q4"] / (2 * RPM_ONE * res["cycles"])
            if res["cycles"] else None, "ku": None, "pu_s": None}
-    ult = excite.relay_ultimate(raw, period_us(rate_hz))
+    ult = protocol.relay_ultimate(raw, period_us(rate_hz))
     if ult is not None:
         out["ku"], out["pu_s"] = ult
     return out
@@ -275,7 +274,7 @@ def command(port: str, amplitude: float, hysteresis_rpm: float | None, setpoint_
     where = f"relay test on {port}"
     if board is None:
         raise HostError(f"{where}: {summary['stop_reason']} (log in {csv_path})")
-    if board["state"] != excite.RELAY_DONE:
+    if board["state"] != protocol.RELAY_DONE:
         why = BOARD_ABORTS.get(board["state"], f"state {board['state']}")
         raise HostError(f"{where}: the board aborted its relay after {board['cycles']} cycles: "
                         f"{why} (log in {csv_path})")

@@ -35,7 +35,7 @@ from host.board import capture, experiments, settle
 from host.board import link as linkmod
 from host.errors import HostError
 
-DUTY_MAX = 0.95  # the firmware's output limit (firmware.app Config.duty_max_pct)
+DUTY_MAX = 0.95  # the firmware's output limit (firmware.config Config.duty_max_pct)
 
 
 def _check_room(ex: experiments.Excitation, duty: float, amplitude: float) -> None:

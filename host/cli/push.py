@@ -13,7 +13,7 @@ from __future__ import annotations
 import click
 
 from firmware import protocol_host as protocol
-from firmware.fixedpoint import gain_to_q23, q23_to_gain
+from firmware.fixedpoint_host import gain_to_q23, q23_to_gain
 from firmware.pid import coefficients
 from host.board import link as linkmod
 from host.errors import HostError, NoAnswer, Refused

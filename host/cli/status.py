@@ -7,7 +7,7 @@ import json
 import click
 
 from firmware import protocol_host as protocol
-from firmware.fixedpoint import q23_to_gain
+from firmware.fixedpoint_host import q23_to_gain
 from host import faults
 from host.board import link as linkmod
 from host.board import motion

@@ -18,8 +18,9 @@ import click
 import numpy as np
 
 from firmware import protocol_host as p
-from firmware.fixedpoint import RPM_ONE, q23_to_gain
-from firmware.trial import (
+from firmware.fixedpoint import RPM_ONE
+from firmware.fixedpoint_host import q23_to_gain
+from firmware.protocol_host import (
     R_CHATTER,
     R_EXCURSION,
     R_FAULT,

@@ -20,7 +20,7 @@ from typing import NamedTuple
 import click
 import numpy as np
 
-from firmware.app import Config as FirmwareConfig
+from firmware.config import Config as FirmwareConfig
 from firmware.fixedpoint import DUTY_ONE, GAIN_Q
 from host.errors import HostError
 from host.files import gainsfile

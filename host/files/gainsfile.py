@@ -13,7 +13,7 @@
 
 The q23 integers are what the board runs; ``kp``/``ki``/``kd`` are exactly ``q23 / 2**23``.
 ``rate_hz`` ... ``duty_slew_pct_per_s`` are the loop they were tuned on, in the units of
-`firmware.app.Config` (the duty limit and slew are absent, None, in files written before the
+`firmware.config.Config` (the duty limit and slew are absent, None, in files written before the
 tuner modelled them).  Times never reached are null.  Margins are numbers, or the strings
 "inf" (no crossover) and "-inf" (the closed loop is unstable: no margin means anything);
 null is a margin not recorded (files written before this distinction, where null stood for
@@ -32,8 +32,8 @@ import math
 import os
 from dataclasses import dataclass, field
 
-from firmware.app import Config as FirmwareConfig
-from firmware.app import duty_limits_q27
+from firmware.config import Config as FirmwareConfig
+from firmware.config import duty_limits_q27
 from firmware.failsafe import Failsafe
 from firmware.fixedpoint import DUTY_ONE, GAIN_Q, RPM_MAX_Q4
 from firmware.pid import coefficients, filter_tf_us, period_us

@@ -16,7 +16,7 @@ What is modelled, per control period ``dt = 1/rate_hz``:
   output limits and setpoint slew;
 * the output stage: `firmware.failsafe.Failsafe.output` without a cut (`kernels.output`): the
   duty limit, then the duty slew from the previous applied duty, except that a request <= 0 is
-  0 at once.  The limit and slew are `firmware.app.duty_limits_q27` of the firmware's `Config`
+  0 at once.  The limit and slew are `firmware.config.duty_limits_q27` of the firmware's `Config`
   (95 %, 1000 %/s: 5 % per step at 200 Hz), as in the board's speed mode
   ``fs.output(pid.step(target, rpm), 0)``.  ``tests/tuning/test_closedloop.py`` proves every
   applied duty equal to the firmware modules'.  Not modelled: the failsafes' cuts (brake,

@@ -7,8 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware.app import Config as FirmwareConfig
-from firmware.app import duty_limits_q27
+from firmware.config import Config as FirmwareConfig
+from firmware.config import duty_limits_q27
 from firmware.failsafe import Failsafe
 from firmware.fixedpoint import DUTY_ONE, GAIN_Q, RPM_MAX_Q4
 from firmware.pid import POLE_Q, Pid, period_us, step_coefficients
@@ -19,7 +19,7 @@ from host.tuning.discrete import ControllerTf
 class LoopConfig:
     """How the board runs the loop: rate, derivative filter, delay, duty limit and slew.
 
-    The defaults are the firmware's (`firmware.app.Config`), in its units; ``delay_samples``
+    The defaults are the firmware's (`firmware.config.Config`), in its units; ``delay_samples``
     is the loop's delay (see the module docstring); ``out_min_q27`` the Pid's lower output
     limit (0 on the board).
     """

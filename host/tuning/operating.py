@@ -8,7 +8,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware.fixedpoint import DUTY_ONE, RPM_ONE, duty_to_q27
+from firmware.fixedpoint import DUTY_ONE, RPM_ONE
+from firmware.fixedpoint_host import duty_to_q27
 from host.tuning import kernels
 from host.tuning.discrete import DiscretePlant
 from host.tuning.loopconfig import LoopConfig

@@ -10,7 +10,7 @@ import numpy as np
 from host.errors import HostError
 from host.tuning import discrete, engine, loopconfig, zn
 
-D_FILTER_HZ = 20  # the firmware's derivative filter (firmware.app Config.d_filter_hz)
+D_FILTER_HZ = 20  # the firmware's derivative filter (firmware.config Config.d_filter_hz)
 PREDICTION_HORIZON_S = 10.0
 
 

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware.excite import describing_ku
+from firmware.protocol_host import describing_ku
 from host.tuning.discrete import DiscretePlant, frequency_grid, plant_response
 
 
@@ -108,7 +108,7 @@ def relay_ultimate(relay_amplitude: float, oscillation_amplitude: float, period_
     """Åström–Hägglund relay test: a relay of amplitude ``d`` (duty) with hysteresis ``eps``
     (rpm) makes the speed oscillate with amplitude ``a`` (rpm) and period ``period_s``:
     ``Ku = 4 d / (pi sqrt(a**2 - eps**2))`` (the describing function, the firmware's
-    `firmware.excite.describing_ku`), ``Pu = period``.  ValueError when ``a <= eps``.
+    `firmware.protocol_host.describing_ku`), ``Pu = period``.  ValueError when ``a <= eps``.
     """
     if not (relay_amplitude > 0 and oscillation_amplitude > 0 and period_s > 0
             and hysteresis >= 0):

@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 
 from firmware import protocol as p
-from firmware.app import Config
+from firmware.config import Config
 from firmware.fixedpoint import RPM_ONE
 from hil_sim.emulator import Emulator
 from host.board.link import Link

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from firmware.app import Config, duty_limits_q27
+from firmware.config import Config, duty_limits_q27
 from firmware.fixedpoint import DUTY_ONE
 from host.cli import main
 from host.cli import tune as cmd_tune
@@ -242,7 +242,7 @@ def test_an_optimum_on_a_bound_widens_it_and_searches_again(monkeypatch):
 def test_the_hall_noise_figure_is_the_firmware_estimators():
     # the firmware's HallRpm on edges at 200 rpm (23 pole pairs, 6 edges averaged) whose time
     # stamps jitter by 20 us: the std of what the control step reads is the tuner's figure
-    from firmware.app import Config as Cfg
+    from firmware.config import Config as Cfg
     from firmware.hall import FORWARD_SEQUENCE, HallRpm
     from host.tuning import engine
 

@@ -9,21 +9,16 @@ import struct
 
 from fakeboard import Rig, read_file, rmdir_all, tmpdir, write_file
 from firmware import protocol_host as p
-from firmware.app import (
+from firmware.app import App
+from firmware.config import Config, duty_limits_q27
+from firmware.fixedpoint import DUTY_ONE, RPM_ONE
+from firmware.fixedpoint_host import gain_to_q23
+from firmware.protocol_host import (
     MODE_ESTOP,
     MODE_EXCITE,
     MODE_IDLE,
     MODE_RELAY,
     MODE_SPEED,
-    App,
-    Config,
-    duty_limits_q27,
-)
-from firmware.excite import RELAY_DONE, relay_ultimate
-from firmware.fixedpoint import DUTY_ONE, RPM_ONE, gain_to_q23
-from firmware.store import CORRUPT, FILE_NAME, LOADED, MISSING, pack_record
-from firmware.ticks import TICKS_MAX
-from firmware.trial import (
     R_CHATTER,
     R_EXCURSION,
     R_GROWING,
@@ -32,10 +27,14 @@ from firmware.trial import (
     R_SILENCE,
     R_STOPPED,
     R_TIMEOUT,
+    RELAY_DONE,
     TRIAL_KEPT,
     TRIAL_REVERTED,
     TRIAL_RUNNING,
+    relay_ultimate,
 )
+from firmware.store import CORRUPT, FILE_NAME, LOADED, MISSING, pack_record
+from firmware.ticks import TICKS_MAX
 from firmware.version import MAJOR, MINOR, PATCH
 from heap import no_alloc
 

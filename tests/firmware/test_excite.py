@@ -2,20 +2,16 @@
 
 import math
 
-from firmware.excite import (
+from firmware.excite import Chirp, Prbs, Relay, Step, sin_q14
+from firmware.protocol_host import (
     RELAY_ABORT_AMPLITUDE,
     RELAY_ABORT_OVERSPEED,
     RELAY_ABORT_TIMEOUT,
     RELAY_DONE,
     RELAY_IDLE,
     RELAY_RUNNING,
-    Chirp,
-    Prbs,
-    Relay,
-    Step,
     describing_ku,
     relay_ultimate,
-    sin_q14,
 )
 from heap import BOARD_INT_MAX, no_alloc
 
@@ -165,7 +161,7 @@ def test_relay_measures_a_known_oscillation():
     assert abs(period - 40) <= 1, period  # 4 L
     a_q4 = r.pp_sum_q4 / 8
     assert abs(a_q4 - 64 / 8 * 10) <= 9, a_q4  # gain * d * L = 80 rpm_q4 (a triangle)
-    ku, pu_s = r.ultimate(5000)
+    ku, pu_s = relay_ultimate(r.result(), 5000)
     assert abs(pu_s - 0.2) < 0.01
     assert abs(ku - 4 * 0.125 / (math.pi * a_q4 / 16)) < 1e-9
 
@@ -185,7 +181,7 @@ def test_relay_ku_is_the_describing_function_with_hysteresis():
     assert res[4:] == (r.high_steps, r.low_steps, r.pp_sum_q4)
     a = r.pp_sum_q4 / (2 * 16 * 6)
     assert abs(a - (80 + 40) / 16) <= 9 / 16, a
-    ku, pu_s = r.ultimate(5000)
+    ku, pu_s = relay_ultimate(r.result(), 5000)
     d, h = 0.125, 40 / 16
     assert abs(ku - 4 * d / (math.pi * math.sqrt(a * a - h * h))) < 1e-12
     assert ku > 1.05 * 4 * d / (math.pi * a)  # 1/sqrt(1 - (h/a)^2) = 1.06
@@ -211,7 +207,7 @@ def test_relay_aborts():
     r.start(1600, 1600, 1 << 26)
     r.step(2001)
     assert r.state == RELAY_ABORT_OVERSPEED
-    assert r.ultimate(5000) is None
+    assert relay_ultimate(r.result(), 5000) is None
 
 
 def test_generators_allocate_nothing_and_stay_small():

@@ -3,7 +3,8 @@
 Plain functions and asserts only: tests/mp runs this very file in MicroPython.
 """
 
-from firmware.fixedpoint import DUTY_ONE, RPM_MAX_Q4, gain_to_q23, rpm_to_q4
+from firmware.fixedpoint import DUTY_ONE, RPM_MAX_Q4
+from firmware.fixedpoint_host import gain_to_q23, rpm_to_q4
 from firmware.pid import Pid, coefficients
 from float_pid import FloatPid
 from lcg import Lcg

@@ -2,20 +2,22 @@
 
 from firmware.fixedpoint import DUTY_ONE
 from firmware.protocol import FAULT_BRAKE, FAULT_HALL
-from firmware.trial import (
+from firmware.protocol_host import (
     R_CHATTER,
     R_EXCURSION,
     R_FAULT,
     R_GROWING,
+    R_HOST,
     R_NONE,
     R_OSCILLATION,
     R_SILENCE,
+    R_STOPPED,
     R_TIMEOUT,
     TRIAL_KEPT,
     TRIAL_REVERTED,
     TRIAL_RUNNING,
-    Trial,
 )
+from firmware.trial import Trial
 from heap import no_alloc
 
 _MAX = DUTY_ONE * 95 // 100
@@ -108,11 +110,19 @@ def test_excursion_fault_and_silence_revert_at_once():
 
 def test_keep_ends_the_supervision():
     t = _trial(window=10)
-    assert t.keep() == 1 and t.state == TRIAL_KEPT
-    assert t.keep() == 0  # nothing to keep any more
+    assert t.running() == 1
+    assert t.keep(1) == 0 and t.state == TRIAL_KEPT and t.running() == 0
+    assert t.keep(1) == -1 and t.keep(0) == -1  # nothing to keep or revert any more
     for _ in range(20):
         assert t.check(_LIMIT * 2, 0, _MAX, 0xFF, 1) == R_NONE
     assert t.stop(R_TIMEOUT) == 0 and t.state == TRIAL_KEPT
+
+
+def test_the_hosts_revert_and_a_stop_name_their_reason():
+    t = _trial(window=10)
+    assert t.keep(0) == 1 and t.state == TRIAL_REVERTED and t.reason == R_HOST
+    t = _trial(window=10)
+    assert t.stop() == 1 and t.state == TRIAL_REVERTED and t.reason == R_STOPPED
 
 
 def test_check_allocates_nothing():

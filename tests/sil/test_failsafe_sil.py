@@ -14,8 +14,9 @@ import pytest
 from sil_safety import Session, first
 
 from firmware import protocol_host as p
-from firmware.app import Config, duty_limits_q27
-from firmware.fixedpoint import gain_to_q23, q27_to_u16
+from firmware.config import Config, duty_limits_q27
+from firmware.fixedpoint import q27_to_u16
+from firmware.fixedpoint_host import gain_to_q23
 from host.board import link as linkmod
 
 CFG = Config()

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from fakeboard import FakeBoard  # tests/firmware
-from firmware.app import App, Config
+from firmware.app import App
+from firmware.config import Config
 from firmware.fixedpoint import DUTY_ONE, RPM_MAX_Q4
 from host import jit
 from host.tuning import closedloop, discrete, kernels, loopconfig, metrics, operating

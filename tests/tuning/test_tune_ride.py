@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from firmware.app import Config, duty_limits_q27
+from firmware.config import Config, duty_limits_q27
 from firmware.failsafe import Failsafe
 from firmware.fixedpoint import DUTY_ONE, GAIN_Q, RPM_MAX_Q4
 from firmware.pid import Pid, coefficients, period_us
