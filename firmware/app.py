@@ -21,7 +21,7 @@ the control side only through this interface:
     generator(ftype)        the Step, Prbs or Chirp a test command runs, to configure first
     relay                   the Relay, to configure first, and its result
     testing(), speed_held() whether a test runs; whether a nonzero speed is held
-    stream(mode, decim)     the telemetry stream's settings
+    stream(mode, n)         the telemetry stream's settings (a frame every n steps)
     send_telemetry(write)   the ring's reading side: write() each queued frame
     svc_faults              the faults the main loop owns (store, watchdog), or'ed into faults()
     quit                    set after T_REPL's ACK: the board's run loop returns
