@@ -19,8 +19,9 @@ from typing import NamedTuple
 import click
 import numpy as np
 
-from firmware.app import Config as FirmwareConfig
-from firmware.fixedpoint import DUTY_ONE, gain_to_q23
+from firmware.config import Config as FirmwareConfig
+from firmware.fixedpoint import DUTY_ONE
+from firmware.fixedpoint_host import gain_to_q23
 from host.errors import HostError
 from host.files import gainsfile
 from host.tuning import choice, engine, firefly, limits, loopconfig, plant, zn
