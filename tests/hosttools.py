@@ -9,7 +9,8 @@ import subprocess
 import sys
 from types import SimpleNamespace
 
-from host.files import gainsfile
+from hil_sim import plants
+from host.files import gainsfile, modelfile
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 
@@ -57,3 +58,12 @@ def gains(kp_q23: int = 20_000, ki_q23: int = 90_000, kd_q23: int = 300, rate_hz
                            {"name": "itae", "horizon_s": 10.0, "setpoint_rpm": 200.0,
                             "units": "s^2"}, "0" * 64,
                            {"firefly": chosen, **(methods or {})})
+
+
+def paper_model() -> modelfile.Model:
+    """The emulator's paper plant, exactly, in duty -> rpm."""
+    scale = plants.PAPER_U_FS * plants.PAPER_Y_FS_RPM
+    return modelfile.Model(
+        num=tuple(c * scale for c in plants.PAPER_NUM), den=plants.PAPER_DEN,
+        sample_rate_hz=200.0, operating_point_duty=0.27, operating_point_rpm=200.0,
+        fit_estimation_percent=100.0, fit_validation_percent=100.0)

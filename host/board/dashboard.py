@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import collections
 import contextlib
+import math
 import threading
 import time
 
@@ -21,18 +22,22 @@ import numpy as np
 from firmware import protocol_host as protocol
 from firmware.fixedpoint import RPM_ONE
 from host import faults
-from host.board import capture, motion, state
+from host.board import capture, motion, settle, state, trial
 from host.board import link as linkmod
 from host.errors import HostError
-from host.files import backupfile
+from host.files import backupfile, gainsfile
 from host.files.gainsfile import Gains
 from host.files.modelfile import Model
 from host.tuning import engine, loopconfig
+from host.tuning.limits import margin_problems
 
 REFRESH_MS = 50  # 20 Hz page updates; every row goes to the page, none is skipped
 STATUS_MS = 1000
 KEEP_ROWS = 20_000  # rows a page may catch up on (100 s at 200 frames/s)
 COLUMNS = ("t", "seq", "sp", "rpm", "duty", "p", "i", "d", "rx_ms")
+TRIAL_SETTLE_S = 60.0  # a trial gives up on a speed that does not settle within this
+TRIAL_STATES = {protocol.TRIAL_NONE: "none", protocol.TRIAL_RUNNING: "running",
+                protocol.TRIAL_KEPT: "kept", protocol.TRIAL_REVERTED: "reverted"}
 
 
 def predict(model: Model, gains: Gains, from_rpm: float, to_rpm: float,
@@ -76,6 +81,8 @@ class Session:
         self.ended: str | None = None
         self._recording: tuple[str, threading.Event, threading.Thread] | None = None
         self.recorded: dict | None = None  # the last recording's summary
+        self._trial: threading.Thread | None = None
+        self.trial_outcome: str | None = None  # the last trial's line, once it has ended
         self.link.keep_telemetry = True
         mode = protocol.STREAM_EXT if extended else protocol.STREAM_BASIC
         self.link.request(protocol.T_STREAM, (mode, 1))
@@ -191,11 +198,73 @@ class Session:
         return capture.describe(self.recorded) if self.recorded and "frames" in \
             self.recorded else f"{path}: {self.recorded}"
 
+    def start_trial(self, from_rpm: float, step_rpm: float, seconds: float, path: str) -> str:
+        """`host trial` of the loaded gains.json (its chosen method) at ``from_rpm``, on a link
+        of its own, in a thread: checked first on the loaded model as `host trial --model`
+        checks them (the page has no --force), then run under the board's supervisor, the
+        step's run log in ``path``; the wheel is at rest after it.  `trial_outcome` says how
+        it ended, a refusal included."""
+        if self.model is None or self.gains is None:
+            raise HostError("a trial needs the gains and the model they were tuned on: start "
+                            "the dashboard with --model and --gains")
+        if self.trial_running():
+            raise HostError("a trial is running already")
+        if self.gains.rate_hz != self.info.rate_hz:
+            raise HostError(f"refusing the trial: the gains were tuned for {self.gains.rate_hz}"
+                            f" Hz, the board runs {self.info.rate_hz} Hz")
+        if not (math.isfinite(step_rpm) and step_rpm != 0):
+            raise HostError(f"the trial's step {step_rpm:g} rpm must be a non-zero change")
+        r0 = round(from_rpm * RPM_ONE) / RPM_ONE
+        r1 = r0 + step_rpm
+        motion.check_setpoint(r0, self.config, "trial at")
+        motion.check_setpoint(r1, self.config, "the trial step's setpoint")
+        motion.refuse_if_blocked(self.link)
+        name, q23 = gainsfile.choose(self.gains, None)
+        self.trial_outcome = None
+
+        def run() -> None:
+            try:
+                try:  # off the page's event loop: the prediction may compile the loop first
+                    margins, predicted = trial.predict(self.model, self.gains, q23, r0, r1,
+                                                       seconds)
+                except ValueError as exc:
+                    raise HostError(f"cannot predict the trial on the model: {exc}") from exc
+                problems = margin_problems(margins)
+                if problems:
+                    raise HostError(f"refusing to try {name}'s gains: " + "; ".join(problems)
+                                    + " on the model")
+                with linkmod.Link(self.url) as lnk:
+                    info = linkmod.hello(lnk)
+                    failed = True
+                    try:
+                        band = trial.hold(lnk, info, r0, step_rpm, seconds, TRIAL_SETTLE_S)
+                        result = trial.run(lnk, info, q23, r0, r1, seconds, band, path,
+                                           predicted, TRIAL_SETTLE_S)
+                        failed = False
+                    finally:
+                        settle.finish(lnk, stop_test=False, failed=failed)
+                self.trial_outcome = _trial_line(name, result)
+            except HostError as exc:
+                self.trial_outcome = f"host: {exc}"
+
+        self._trial = threading.Thread(target=run, name="dashboard trial", daemon=True)
+        self._trial.start()
+        return (f"trial of {name}'s gains at {r0:g} -> {r1:g} rpm: checking them on the model, "
+                "then on the wheel (the board reverts them by itself unless the step matches "
+                "the prediction)")
+
+    def trial_running(self) -> bool:
+        return self._trial is not None and self._trial.is_alive()
+
     def status_text(self) -> str:
         st = linkmod.status(self.link)
         hall = "none yet" if st["hall_state"] == 0xFF else f"{st['hall_state']:03b}"
         names = ", ".join(faults.names(st["faults"])) or "none"
+        tried = TRIAL_STATES.get(st["trial"], str(st["trial"]))
+        if st["trial"] == protocol.TRIAL_REVERTED:
+            tried += f" ({trial.REASONS.get(st['trial_reason'], st['trial_reason'])})"
         return (f"mode: {motion.MODE_NAMES.get(st['mode'], st['mode'])} | faults: {names} | "
+                f"trial: {tried} | "
                 f"hall: {hall} dir {st['direction']:+d} | board rx {st['frames_rx']} "
                 f"bad_crc {st['bad_crc']} tx {st['frames_tx']} dropped {st['tx_dropped']} | "
                 f"host frames {self.cap.tracker.frames} lost {self.cap.tracker.lost} "
@@ -208,3 +277,14 @@ class Session:
         with contextlib.suppress(HostError):
             self.link.request(protocol.T_STREAM, (protocol.STREAM_OFF, 1))
         self.link.close()
+
+
+def _trial_line(name: str, result: dict) -> str:
+    """The page's line for a trial that ended: kept or reverted, why, the step's ITAE."""
+    figures = ""
+    if result.get("measured"):
+        figures = f"; step ITAE measured {result['measured']['itae']:.4g} s^2"
+        if result.get("predicted"):
+            figures += f", predicted {result['predicted']['itae']:.4g}"
+    verdict = "kept" if result["kept"] else f"reverted: {result['why']}"
+    return f"trial of {name}'s gains: {verdict}{figures} (the wheel is at rest)"

@@ -66,14 +66,17 @@ def make_document(session: dashboard.Session, window_s: float, out_dir: str):
         step_in = NumericInput(value=150, low=0, title="step to rpm", name="step_rpm", width=110)
         step_s = NumericInput(value=3, low=0.1, mode="float", title="for s", name="step_s",
                               width=80)
+        trial_in = NumericInput(value=10, title="trial step rpm", name="trial_step", width=110)
         path_in = TextInput(value=f"{out_dir}/dashboard.csv", title="run log",
                             name="record_path", width=220)
         buttons = {name: Button(label=label, name=name, width=110) for name, label in (
             ("hold", "hold speed"), ("step", "step"), ("stop", "stop"),
-            ("clear", "clear faults"), ("backup", "backup"), ("record", "record"))}
+            ("clear", "clear faults"), ("backup", "backup"), ("record", "record"),
+            ("trial", "trial gains"))}
         buttons["stop"].button_type = "danger"
         count = [0]
         shown: list = [None]  # the prediction on the page
+        told: list = [session.trial_outcome]  # the trial outcome the page has said
 
         def act(name, fn) -> None:
             def handler() -> None:
@@ -97,6 +100,11 @@ def make_document(session: dashboard.Session, window_s: float, out_dir: str):
         act("clear", session.clear_faults)
         act("backup", lambda: session.backup(f"{out_dir}/board-backup.json"))
         act("record", record)
+        act("trial", lambda: session.start_trial(float(rpm_in.value or 0),
+                                                 float(trial_in.value or 0),
+                                                 float(step_s.value or 0),
+                                                 f"{out_dir}/trial.csv"))
+        buttons["trial"].disabled = session.gains is None or session.model is None
 
         def update() -> None:
             if session.prediction is not None and session.prediction[0] != shown[0]:
@@ -113,6 +121,10 @@ def make_document(session: dashboard.Session, window_s: float, out_dir: str):
                 status.text = f"host: {exc}"
             if session.ended:
                 status.text += f" | telemetry ended: {session.ended}"
+            running = session.trial_running()
+            if not running and session.trial_outcome and session.trial_outcome != told[0]:
+                told[0] = said.text = session.trial_outcome
+            buttons["trial"].label = "trial running" if running else "trial gains"
 
         doc.add_periodic_callback(update, dashboard.REFRESH_MS)
         doc.add_periodic_callback(show_status, dashboard.STATUS_MS)
@@ -122,6 +134,7 @@ def make_document(session: dashboard.Session, window_s: float, out_dir: str):
                 sizing_mode="stretch_width", styles=wrap),
             row(buttons["stop"], buttons["clear"], buttons["backup"], path_in,
                 buttons["record"], sizing_mode="stretch_width", styles=wrap),
+            row(trial_in, buttons["trial"], sizing_mode="stretch_width", styles=wrap),
             said, sizing_mode="stretch_width")
         doc.add_root(column(status, speed, duty, controls, sizing_mode="stretch_width"))
         doc.title = f"ebike-tune live: {session.url}"

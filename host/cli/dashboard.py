@@ -30,7 +30,7 @@ def command(port: str, baud: int, listen_port: int, extended: bool, window_s: fl
     """Show the board at PORT live in the browser: setpoint, speed and duty plots, faults,
     hall state and link counters, and controls (hold, step, stop, clear faults, backup,
     record a run log as `host capture` does); with --model and --gains a step is drawn with
-    the tuner's prediction over it.
+    the tuner's prediction over it, and "trial gains" runs `host trial` of the gains.
 
     PORT may be a `host serve` URL (socket://127.0.0.1:N); any other PORT is served here
     too, and its socket:// URL printed on the second line, so that `host capture`, `host step`

@@ -21,7 +21,7 @@ from host.board import dashboard
 from host.files import gainsfile, modelfile
 from host.files.runlog import read_run
 from tests.board.test_serve import proc
-from tests.hosttools import gains, host, one_line_error
+from tests.hosttools import gains, host, one_line_error, paper_model
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
@@ -174,3 +174,57 @@ def test_dashboard_errors_are_one_line(tmp_path):
     one_line_error(host("dashboard", "/dev/no-such-board", "--no-browser"), "no-such-board")
     one_line_error(host("dashboard", "/dev/no-such-board", "--no-browser", "--model",
                         str(tmp_path / "m.json")), "--model and --gains go together")
+
+
+def test_dashboard_trial_keeps_good_gains_and_refuses_unsafe_ones(tmp_path):
+    """The page's trial button runs `host trial` on the loaded gains against the loaded model:
+    on the emulator's paper plant (its exact G(s) is the model) good gains are kept and the
+    board runs them after; gains unstable on the model are refused before the board sees them."""
+    from tests.cli.test_trial import KD_Q23, KI_Q23, KP_Q23
+
+    model_path, gains_path = str(tmp_path / "model.json"), str(tmp_path / "gains.json")
+    modelfile.write_model(model_path, paper_model())
+    gainsfile.write(gains_path, gains(KP_Q23, KI_Q23, KD_Q23))
+    pw, ctx = browser(tmp_path)
+    try:
+        with proc("sim", "--plant", "paper", "--fresh", "--speed", "4",
+                  first_line="/dev/") as (_, port), \
+                proc("dashboard", port, "--no-browser", "--out-dir", str(tmp_path),
+                     "--model", model_path, "--gains", gains_path,
+                     first_line="http://127.0.0.1:") as (dash, page_url):
+            shared = dash.stdout.readline().strip()
+            page = ctx.new_page()
+            page.goto(page_url)
+            wait_for(page, "window.Bokeh !== undefined && Bokeh.documents.length > 0")
+            wait_for(page, f"{model(page, 'telemetry')} && "
+                     f"{model(page, 'telemetry')}.data.t.length > 10")
+            page.evaluate(f"{model(page, 'hold_rpm')}.value = 200")
+            page.evaluate(f"{model(page, 'step_s')}.value = 3")
+            page.get_by_role("button", name="trial gains").click()
+            started = wait_for(page, f"{model(page, 'said')}.text")
+            ended = wait_for(page, f"{model(page, 'said')}.text.includes('(the wheel is at "
+                             f"rest)') && {model(page, 'said')}.text", 120)
+            status = wait_for(page, f"{model(page, 'status')}.text.includes('trial: kept') && "
+                              f"{model(page, 'status')}.text", 10)
+            st = json.loads(host("status", shared, "--json").stdout)
+            session = dashboard.Session(shared, model=paper_model(),
+                                        gains=gains(10 * KP_Q23, 4 * KI_Q23, KD_Q23))
+            try:
+                session.start_trial(200, 10, 3, str(tmp_path / "wild.csv"))
+                deadline = time.monotonic() + 60
+                while session.trial_running() and time.monotonic() < deadline:
+                    time.sleep(0.1)
+                refused = session.trial_outcome
+            finally:
+                session.close()
+    finally:
+        ctx.close()
+        pw.stop()
+    assert started.startswith("trial of firefly's gains at 200 -> 210 rpm: checking"), started
+    assert refused is not None and refused.startswith("host: refusing to try firefly's gains: ")
+    assert ended.startswith("trial of firefly's gains: kept; step ITAE measured"), ended
+    assert "mode: idle" in status
+    assert (st["gains"]["kp_q23"], st["gains"]["ki_q23"]) == (KP_Q23, KI_Q23)
+    run = read_run(str(tmp_path / "trial.csv"))
+    assert run.lost_frames == 0 and 210 in run.setpoint_rpm
+    assert not (tmp_path / "wild.csv").exists()

@@ -9,9 +9,8 @@ import subprocess
 import sys
 
 import pytest
-from hosttools import ROOT, gains, host, one_line_error
+from hosttools import ROOT, gains, host, one_line_error, paper_model
 
-from hil_sim import plants
 from host.files import gainsfile, modelfile
 
 SPEED = 4
@@ -21,11 +20,7 @@ KP_Q23, KI_Q23, KD_Q23 = 244409, 114790, 41133  # the paper demo's firefly set (
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
     out = tmp_path_factory.mktemp("trial")
-    scale = plants.PAPER_U_FS * plants.PAPER_Y_FS_RPM
-    modelfile.write_model(out / "model.json", modelfile.Model(
-        num=tuple(c * scale for c in plants.PAPER_NUM), den=plants.PAPER_DEN,
-        sample_rate_hz=200.0, operating_point_duty=0.27, operating_point_rpm=200.0,
-        fit_estimation_percent=100.0, fit_validation_percent=100.0))
+    modelfile.write_model(out / "model.json", paper_model())
     gainsfile.write(out / "good.json", gains(KP_Q23, KI_Q23, KD_Q23))
     gainsfile.write(out / "wild.json", gains(10 * KP_Q23, 4 * KI_Q23, KD_Q23))
     return out
