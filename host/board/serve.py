@@ -8,10 +8,12 @@ Each client connects to ``socket://127.0.0.1:N`` and speaks the board's own prot
   (a repeated seq+type+payload within 2 s) never merges two clients' commands; a client's own
   retry of its last command gets the cached answer, as the board would give it;
 - owns the stream: each client's ``stream`` request is kept per client and the board streams the
-  most any client asks (extended over basic); a basic client gets the extended frames cut to
-  basic, a client asking a multiple of the board's decimation gets every k-th frame with a
-  frame counter of its own (a lost frame stays a gap; at the board's decimation it is the
-  board's), another decimation is refused ``busy`` (the first client streaming sets it);
+  most any client asks (extended over basic) at the greatest common divisor of the clients'
+  decimations; a basic client gets the extended frames cut to basic, and each client every
+  k-th board frame with a frame counter of its own (a lost frame stays a gap; a client that
+  starts at the board's decimation starts at the board's numbers), so a client asking a finer
+  decimation than the others lowers the board's without a jump in theirs, and the board's
+  rises again when it goes;
 - fans telemetry and ``boot`` out to every client through a queue each, so a slow client can
   only drop itself;
 - keeps the board's comm-timeout failsafe truthful: it pings the board while clients are
@@ -25,6 +27,7 @@ Each client connects to ``socket://127.0.0.1:N`` and speaks the board's own prot
 from __future__ import annotations
 
 import contextlib
+import math
 import queue
 import socket
 import struct
@@ -52,6 +55,7 @@ class Client:
         self.name = name
         self.heard = time.monotonic()
         self.mode = protocol.STREAM_OFF
+        self.decimation = 1  # the client's own wish
         self.k = 1  # every k-th board frame
         self.phase: int | None = None  # board frames since the last one sent (None: send next)
         self.seq = 0xFF  # this client's frame counter, as the board's own: it never restarts
@@ -194,38 +198,46 @@ class Server:
 
     def _stream(self, client: Client, mode: int, decimation: int) -> tuple[int, bytes] | None:
         with self._lock:
-            others = any(c.mode for c in self.clients if c is not client)
-            # The board's decimation changes only for a client streaming alone: another
-            # client's frame counter and time base would jump.
-            board_dec = self._board_stream[1] if others else (decimation if mode else 1)
-            if mode and decimation % board_dec:
-                return _nak(protocol.T_STREAM, protocol.E_BUSY, 1)
-            was = (client.mode, client.k, client.phase)
-            k = decimation // board_dec
-            if not (client.mode and client.k == k):  # (re)started: the next frame goes out
-                client.phase = None
-            client.mode, client.k = mode, k
-            reply = self._set_board_stream(board_dec)
+            was = (client.mode, client.decimation, client.k, client.phase)
+            if not (client.mode and client.decimation == decimation):
+                client.phase = None  # (re)started: the next frame goes out
+            client.mode, client.decimation = mode, decimation
+            reply = self._set_board_stream()
             if reply is None or reply[0] != protocol.T_ACK:
-                client.mode, client.k, client.phase = was
+                client.mode, client.decimation, client.k, client.phase = was
                 return reply
         return _ack(protocol.T_STREAM)
 
-    def _set_board_stream(self, decimation: int) -> tuple[int, bytes] | None:
-        """Stream the most any client asks for; the board's reply (an ACK if nothing changed)."""
-        modes = [c.mode for c in self.clients if c.mode]
-        want = (max(modes), decimation) if modes else (protocol.STREAM_OFF, 1)
-        if want == self._board_stream:
-            return _ack(protocol.T_STREAM)
-        payload = struct.pack(protocol.REQUEST[protocol.T_STREAM][0], *want)
-        try:
-            reply = self.link.forward(protocol.T_STREAM, payload)
-        except HostError:
-            return None
-        if reply is not None and reply[0] == protocol.T_ACK:
+    @property
+    def board_stream(self) -> tuple[int, int]:
+        """(mode, decimation) the board streams at."""
+        return self._board_stream
+
+    def _set_board_stream(self) -> tuple[int, bytes] | None:
+        """Stream the most any client asks for, at the greatest common divisor of their
+        decimations; each client's k follows, its phase rescaled to the new board frames.  The
+        board's reply (an ACK if nothing changed)."""
+        streaming = [c for c in self.clients if c.mode]
+        want = ((max(c.mode for c in streaming), math.gcd(*(c.decimation for c in streaming)))
+                if streaming else (protocol.STREAM_OFF, 1))
+        old = self._board_stream[1]
+        reply = _ack(protocol.T_STREAM)
+        if want != self._board_stream:
+            payload = struct.pack(protocol.REQUEST[protocol.T_STREAM][0], *want)
+            try:
+                reply = self.link.forward(protocol.T_STREAM, payload)
+            except HostError:
+                return None
+            if reply is None or reply[0] != protocol.T_ACK:
+                return reply
             if not self._board_stream[0]:
                 self._last_seq = None  # a new stream: no gap to its first frame
             self._board_stream = want
+        board = self._board_stream[1]
+        for c in streaming:
+            if c.phase is not None and board != old:
+                c.phase = c.phase * old // board
+            c.k = c.decimation // board
         return reply
 
     def stop_motor(self) -> None:
@@ -265,7 +277,7 @@ class Server:
                 return
             if self.owner is client or not self.clients:
                 self.stop_motor()
-            self._set_board_stream(self._board_stream[1])
+            self._set_board_stream()
 
     # ---- telemetry ----
 
@@ -291,10 +303,8 @@ class Server:
             for c in self.clients:
                 if not c.mode:
                     continue
-                if c.k == 1:
-                    c.phase, c.seq = 0, frame.seq  # every frame: the board's own numbers
-                elif c.phase is None:
-                    c.phase, c.seq = 0, (c.seq + 1) & 0xFF
+                if c.phase is None:  # its first frame: at k 1, the board's own numbers
+                    c.phase, c.seq = 0, frame.seq if c.k == 1 else (c.seq + 1) & 0xFF
                 else:
                     c.phase += gap
                     if c.phase % c.k:

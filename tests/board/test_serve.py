@@ -151,18 +151,62 @@ def test_two_clients_with_the_same_seq_are_not_a_retry_but_a_clients_repeat_is(m
     assert _uptime(other) >= _uptime(first) + 250
 
 
-def test_repl_and_an_odd_decimation_are_refused_through_the_server():
-    with sim_and_serve() as (_, _, url):
-        lnk = watch(url)  # basic at decimation 1 ...
-        with linkmod.Link(url) as other:
-            other.request(protocol.T_STREAM, (protocol.STREAM_BASIC, 3))  # a multiple: fine
-            with pytest.raises(Exception, match="busy"):
-                other.request(protocol.T_REPL)  # would take the line from every client
-        lnk.close()
-        with linkmod.Link(url) as a, linkmod.Link(url) as b:
-            a.request(protocol.T_STREAM, (protocol.STREAM_BASIC, 2))
-            with pytest.raises(Exception, match="refused stream: busy"):
-                b.request(protocol.T_STREAM, (protocol.STREAM_BASIC, 3))
+def test_the_repl_is_refused_through_the_server():
+    with sim_and_serve() as (_, _, url), linkmod.Link(url) as lnk:
+        with pytest.raises(Exception, match="busy"):
+            lnk.request(protocol.T_REPL)  # would take the line from every client
+
+
+def _frames(links: list[linkmod.Link], seconds: float) -> list[list[linkmod.Frame]]:
+    """The telemetry frames each link receives for ``seconds`` from now."""
+    got: list[list[linkmod.Frame]] = [[] for _ in links]
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        for lnk, out in zip(links, got, strict=True):
+            while not lnk.telemetry.empty():
+                f = lnk.telemetry.get()
+                if f.ftype in (protocol.T_TELEM, protocol.T_TELEM_EXT):
+                    out.append(f)
+        time.sleep(0.02)
+    return got
+
+
+def _steps(frames: list[linkmod.Frame]) -> set[int]:
+    return {(b.seq - a.seq) & 0xFF for a, b in zip(frames, frames[1:], strict=False)}
+
+
+def _rate(frames: list[linkmod.Frame]) -> float:
+    return (len(frames) - 1) / (frames[-1].rx_s - frames[0].rx_s)
+
+
+def test_a_finer_decimation_lowers_the_boards_without_a_jump_in_the_others_counters():
+    """Client a streams every 4th period; b then asks for every period, c for every 6th: the
+    board streams at their greatest common divisor, each gets its own rate with a counter
+    that never jumps, and the board's decimation rises again when b goes."""
+    with proc("sim", "--fresh", first_line="/dev/") as (_, port), serve.Server(port) as srv:
+        a, b, c = (linkmod.Link(srv.url) for _ in range(3))
+        for lnk in (a, b, c):
+            lnk.keep_telemetry = True
+        a.request(protocol.T_STREAM, (protocol.STREAM_BASIC, 4))
+        (before,) = _frames([a], 1.5)
+        assert srv.board_stream == (protocol.STREAM_BASIC, 4)
+        b.request(protocol.T_STREAM, (protocol.STREAM_BASIC, 1))
+        c.request(protocol.T_STREAM, (protocol.STREAM_BASIC, 6))
+        assert srv.board_stream == (protocol.STREAM_BASIC, 1)
+        during = _frames([a, b, c], 2.5)
+        b.close()
+        time.sleep(0.5)
+        board_after = srv.board_stream
+        after, c_after = _frames([a, c], 1.5)
+        a.close()
+        c.close()
+    assert board_after == (protocol.STREAM_BASIC, 2)  # gcd(4, 6) once b went
+    a_all = before + during[0] + after
+    assert _steps(a_all) == {1}, "a's counter jumped or lost a frame"
+    assert _steps(during[1]) == {1} and _steps(during[2] + c_after) == {1}
+    for frames, hz in ((before, 50), (during[0], 50), (during[1], 200), (during[2], 200 / 6),
+                       (after, 50), (c_after, 200 / 6)):
+        assert abs(_rate(frames) - hz) < 0.2 * hz, (_rate(frames), hz)
 
 
 def test_the_motor_stops_when_the_program_that_moves_it_is_killed():
