@@ -147,7 +147,7 @@ class App:
         self._relay = Relay()
         self.trial = Trial(cfg.trial_osc_ms * _MS_US // per)
         self._gen = self._step  # type: Step | Prbs | Chirp
-        self._gen_duty = 1  # the running generator drives duty (1) or the setpoint (0)
+        self._gen_target = p.TARGET_DUTY  # what the running generator drives (protocol)
         self._init_state()
         self._init_ring(cfg.telemetry_slots)
         gc.collect()  # the imports' garbage goes before service.py's code loads: a lower peak
@@ -242,14 +242,17 @@ class App:
             if self._gen.done:
                 self._end_test()
                 return self._mode_duty(rpm, cut)
-            if self._gen_duty:
+            target = self._gen_target
+            if target == p.TARGET_DUTY:
                 self.pid.reset(rpm, self.duty_q27)  # tracks, for a bumpless return
                 return self._center + (off << DUTY_AMP_SHIFT)
-            sp = self._center + off
-            self.setpoint_q4 = sp
             if cut:
                 self.pid.reset(rpm, 0)
                 return 0
+            if target == p.TARGET_LOAD:  # the loop holds its setpoint against a duty load:
+                return self.pid.step(self._center, rpm) + (off << DUTY_AMP_SHIFT)  # a hill
+            sp = self._center + off
+            self.setpoint_q4 = sp
             return self.pid.step(sp, rpm)
         if mode == MODE_RELAY:
             r = self._relay
@@ -349,7 +352,8 @@ class App:
         faults = self.fs.faults | self._svc_faults
         if self._stream == p.STREAM_EXT:
             pid = self.pid
-            closed = self.mode == MODE_SPEED or (self.mode == MODE_EXCITE and not self._gen_duty)
+            closed = self.mode == MODE_SPEED or (self.mode == MODE_EXCITE
+                                                 and self._gen_target != p.TARGET_DUTY)
             n = p.encode_telemetry_ext_into(buf, seq, now_us, self.setpoint_q4, rpm, duty, faults,
                                             pid.p_q27 if closed else 0,
                                             pid.i_q27 if closed else 0,
@@ -418,8 +422,11 @@ class App:
             self.mode = MODE_RELAY
             return 0
         # step, prbs, chirp: the generator was configured by the main loop
-        self._gen_duty = 1 if v[0] == p.TARGET_DUTY else 0
-        if self._gen_duty:
+        target = v[0]
+        if target == p.TARGET_LOAD and (mode != MODE_SPEED or self.target_q4 <= 0):
+            return p.E_OUT_OF_RANGE  # no speed held to load
+        self._gen_target = target
+        if target == p.TARGET_DUTY:
             self._center = self.duty_q27
         else:
             self._center = self.target_q4

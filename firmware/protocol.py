@@ -94,6 +94,7 @@ STREAM_BASIC = const(1)
 STREAM_EXT = const(2)
 TARGET_DUTY = const(0)  # amplitude in duty x 2**15, open loop, around the duty at start
 TARGET_SETPOINT = const(1)  # amplitude in rpm_q4, closed loop, around the setpoint
+TARGET_LOAD = const(2)  # step only: duty x 2**15 added to the held loop's output (a hill)
 
 # Commands that can start the motor: their last field is the board's connection id, drawn at
 # boot and changed whenever the motor comes to rest (stop, e-stop, comm timeout, fault, a
@@ -152,7 +153,7 @@ RANGES = {
     T_SET_GAINS: ((0, (KP_MAX << GAIN_Q) - 1), (0, (KI_MAX << GAIN_Q) - 1),
                   (0, (KD_MAX << GAIN_Q) - 1)),
     T_STREAM: ((0, 2), (1, 1000)),
-    T_STEP: ((0, 1), (-32767, 32767), (0, 600000), _CONN),
+    T_STEP: ((0, 2), (-32767, 32767), (0, 600000), _CONN),
     T_PRBS: ((0, 1), (1, 32767), (3, 16), (1, 65535), (1, 1000), _CONN),
     T_CHIRP: ((0, 1), (1, 32767), (1, 65535), (1, 65535), (100, 600000), _CONN),
     T_RELAY: ((1, 32767), (0, 3200), _CONN),

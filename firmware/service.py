@@ -303,9 +303,11 @@ class Service:
 
     def _configure(self, ftype, values):
         """Prepare the generator for a step/prbs/chirp (none runs); the bad field, or -1."""
+        app = self.app
+        if values[0] == p.TARGET_LOAD and (app.mode != MODE_SPEED or app.target_q4 <= 0):
+            return p.NO_FIELD  # a load needs a speed held against it: set a setpoint first
         if not self._within(values[0], values[1], ftype == p.T_STEP):
             return 1
-        app = self.app
         amp = values[1]
         cap = self._steps(app.config.test_max_s * _MS_US)
         if ftype == p.T_STEP:
@@ -336,7 +338,8 @@ class Service:
         """Whether operating point +- amp (+ amp only for a step) stays inside the limits.
 
         Clipping would corrupt the identification: start a duty excitation from a
-        closed-loop operating point (set a setpoint first).
+        closed-loop operating point (set a setpoint first).  A load is checked against the
+        duty running now: the duty that holds the speed, moved by the load at once.
         """
         app = self.app
         if target == p.TARGET_SETPOINT:

@@ -97,6 +97,7 @@ SILENT_MODES = (
     ("setpoint step", (p.T_STEP, (p.TARGET_SETPOINT, 20 * 16, 60_000))),
     ("setpoint prbs", (p.T_PRBS, (p.TARGET_SETPOINT, 20 * 16, 10, 1, 10))),
     ("setpoint chirp", (p.T_CHIRP, (p.TARGET_SETPOINT, 20 * 16, 100, 5000, 60_000))),
+    ("load step (hill)", (p.T_STEP, (p.TARGET_LOAD, -round(0.05 * 2**15), 60_000))),
     ("relay", (p.T_RELAY, (round(0.1 * 2**15), 5 * 16))),
     ("estop", (p.T_ESTOP, ())),
 )

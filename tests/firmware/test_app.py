@@ -324,6 +324,7 @@ _LONG_TESTS = (
     (p.T_STEP, (p.TARGET_SETPOINT, 20 * RPM_ONE, 10_000)),
     (p.T_PRBS, (p.TARGET_SETPOINT, 20 * RPM_ONE, 7, 1, 10)),
     (p.T_CHIRP, (p.TARGET_SETPOINT, 20 * RPM_ONE, 100, 2000, 5000)),
+    (p.T_STEP, (p.TARGET_LOAD, -1638, 10_000)),
     (p.T_RELAY, (3277, 16)),
 )
 
@@ -604,6 +605,53 @@ def test_duty_excitation_that_would_clip_is_refused():
         _done(rig)
 
 
+def test_a_load_step_is_a_hill_the_loop_holds_its_speed_against():
+    """target load: the loop keeps its setpoint and the duty load goes to the power stage
+    beside its output (the failsafe's limit and slew on the sum); the speed dips and
+    recovers, and the test ends back in speed mode at the duty that holds the speed."""
+    rig = _rig("hill", motor_gain_rpm=400)
+    try:
+        rig.tau_steps = 20
+        _hold(rig, 200, 600)
+        u0 = rig.app.duty_q27
+        assert abs(rig.app.rpm_q4 - 200 * RPM_ONE) <= RPM_ONE
+        load = -1638  # -0.05 duty
+        rig.ok(p.T_STEP, (p.TARGET_LOAD, load, 2000))
+        assert rig.app.mode == MODE_EXCITE
+        pid_out = rig.app.pid.p_q27 + rig.app.pid.i_q27 + rig.app.pid.d_q27
+        assert rig.app.duty_q27 == pid_out + (load << 12)  # the load, at once
+        low = rig.app.rpm_q4
+        for _ in range(380):
+            rig.step()
+            low = min(low, rig.app.rpm_q4)
+            assert rig.app.setpoint_q4 == 200 * RPM_ONE
+        assert low < 197 * RPM_ONE  # it dipped ...
+        assert abs(rig.app.rpm_q4 - 200 * RPM_ONE) <= RPM_ONE  # ... and recovered
+        assert abs(rig.app.duty_q27 - u0) < DUTY_ONE // 200  # the loop made up the load
+        assert rig.app.pid.i_q27 - (load << 12) > u0 - DUTY_ONE // 200
+        rig.step(30)
+        assert rig.app.mode == MODE_SPEED and abs(rig.app.duty_q27 - u0) < DUTY_ONE // 200
+    finally:
+        _done(rig)
+
+
+def test_a_load_step_needs_a_held_speed_and_room_in_the_duty():
+    rig = _rig("hillno", motor_gain_rpm=400)
+    try:
+        r = rig.request(p.T_STEP, (p.TARGET_LOAD, -1638, 2000))  # idle: nothing to hold
+        assert r == ("nak", p.E_OUT_OF_RANGE, p.NO_FIELD)
+        assert rig.app.mode == MODE_IDLE and rig.board.duty_u16 == 0
+        _hold(rig, 200, 600)  # at duty 0.5
+        for amp in (-round(0.51 * 32768), round(0.46 * 32768)):  # below 0, above 95 %
+            assert rig.request(p.T_STEP, (p.TARGET_LOAD, amp, 2000)) == (
+                "nak", p.E_OUT_OF_RANGE, 1)
+        # a step only (both sides check this table; the wire's vectors hold the refusal)
+        assert p.check_fields(p.T_PRBS, (p.TARGET_LOAD, 1638, 5, 1, 2, 0)) == 0
+        assert rig.app.mode == MODE_SPEED
+    finally:
+        _done(rig)
+
+
 def test_setpoint_step_and_chirp_run_closed_loop():
     rig = _rig("chirp", motor_gain_rpm=400)
     try:
@@ -777,6 +825,7 @@ def test_control_step_allocates_nothing_in_any_mode():
                     (p.T_CHIRP, (p.TARGET_DUTY, 1638, 1, 65535, 60_000)),
                     (p.T_STEP, (p.TARGET_SETPOINT, -100 * RPM_ONE, 0)),
                     (p.T_PRBS, (p.TARGET_SETPOINT, 50 * RPM_ONE, 9, 3, 7)),
+                    (p.T_STEP, (p.TARGET_LOAD, -1638, 0)),
                     (p.T_RELAY, (3277, 16))):
             rig.ok(*cmd)
             _locked_ticks(rig, 1500, "mode %d" % rig.app.mode)
