@@ -31,6 +31,7 @@ import time
 from firmware.boards.sil import EDGES_MAX, RX_MAX
 from hil_sim import board_folder
 from hil_sim.firmware_proc import FirmwareError, FirmwareProcess
+from hil_sim.motor import RoadLoad
 from hil_sim.pty_port import PtyPort
 from hil_sim.serial_line import SerialLine
 from hil_sim.tail import TX_LOG_BYTES, ByteTail
@@ -250,6 +251,21 @@ class Emulator:
         (a gains save, say); where exactly is up to the operating system.
         """
         self.at(at_s, lambda: self._power_off(off_s, during_service_s))
+
+    def grade_step(self, grade_percent, at_s=None) -> None:
+        """The road plant's grade becomes ``grade_percent`` at at_s: a torque step on the wheel
+        (`hil_sim.motor.Motor.set_grade`); an event records it."""
+        set_grade = getattr(self.plant, "set_grade", None)
+        if set_grade is None or getattr(self.plant, "load", None) is None:
+            raise ValueError("a grade step needs the road plant")
+        RoadLoad(grade_percent=grade_percent)  # validate in the caller's thread
+
+        def step() -> None:
+            before = self.plant.load.grade_percent
+            set_grade(grade_percent)
+            self._event("grade", f"{before:g} -> {grade_percent:g} %")
+
+        self.at(at_s, step)
 
     def host_send(self, data: bytes) -> None:
         """Bytes from the host, as if written to the pty now (for scripted, repeatable runs)."""

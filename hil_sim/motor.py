@@ -30,6 +30,7 @@ mean speed.  docs/emulator.md has the parameter sources and the measured accurac
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
@@ -174,6 +175,15 @@ class Motor:
         root = math.sqrt(disc)
         self._lams = (0.5 * (-(r_l + b_j) + root), 0.5 * (-(r_l + b_j) - root))
 
+    def set_grade(self, grade_percent):
+        """The road tilts to ``grade_percent`` from now on (a hill's foot): gravity's torque
+        m g sin(atan(G/100)) r and the rolling resistance (cos) change at once, the state not.
+        ValueError on the bench (no road) or for a grade that is not a finite number."""
+        if self.load is None:
+            raise ValueError("the bench has no road: a grade needs the road plant")
+        self.load = dataclasses.replace(self.load, grade_percent=grade_percent)
+        self._derive(self.params, self.load)
+
     # -- observables ---------------------------------------------------------------------
 
     @property
@@ -207,6 +217,19 @@ class Motor:
         slope_nm_s = p.b_nm_s_per_rad + 2.0 * self._kd * abs(w)
         dw_dv = p.kt_nm_per_a / (p.ke_v_s_per_rad * p.kt_nm_per_a + p.r_ohm * slope_nm_s)
         return dw_dv * p.v_bus_v / (1.0 - p.dead_band_duty) * RPM_PER_RAD_S
+
+    def small_signal_tf(self, omega_rad_s):
+        """(num, den): the duty -> rpm transfer function of the motor linearised at steady
+        ``omega_rad_s``, both poles (electrical and mechanical), away from every limit:
+        (V_bus / (1 - dead band)) Kt / ((L s + R)(J s + B + 2 k_drag |w|) + Ke Kt) in rpm.
+        Its DC gain is `small_signal_gain_rpm_per_duty`; den is monic."""
+        p = self.params
+        slope_nm_s = p.b_nm_s_per_rad + 2.0 * self._kd * abs(omega_rad_s)
+        lead = p.l_h * self._j
+        den = (1.0, (p.l_h * slope_nm_s + p.r_ohm * self._j) / lead,
+               (p.r_ohm * slope_nm_s + p.ke_v_s_per_rad * p.kt_nm_per_a) / lead)
+        gain = p.v_bus_v / (1.0 - p.dead_band_duty) * p.kt_nm_per_a * RPM_PER_RAD_S / lead
+        return (gain,), den
 
     def bridge_voltage_v(self, duty):
         """Average voltage the enabled bridge applies at ``duty`` (V); None: bridge off."""

@@ -80,6 +80,8 @@ class Capture:
         if frame.ftype == protocol.T_BOOT:
             self._end("the board reset (boot message received)")
             return False
+        if self.ext and frame.ftype == protocol.T_TELEM:
+            return True  # sent before the stream went extended (a wait streams basic frames)
         t16, sp, rpm, duty, faults, pid = telemetry.decode(frame.ftype, frame.payload)
         try:
             t_s, lost = self.tracker.update(frame.seq, t16, frame.rx_s)

@@ -290,10 +290,33 @@ class LoopRun:
     metrics: StepMetrics | None = field(default=None, repr=False)
 
 
+def current_headroom_duty(plant: DiscretePlant, accel_limit_rpm_per_s: float | None) -> float:
+    """The power stage's current limit as a headroom on the plant's input (duty; inf: none).
+
+    A motor at its current limit accelerates at a fixed rate (its torque at the limit less
+    the load, over the inertia): ``accel_limit_rpm_per_s``, read off a log.  On the model's
+    dominant first order, rpm' = (K u - rpm) / tau, so a current-limited input is
+    u <= rpm / K + a tau / K: the headroom, with K the DC gain and tau the slowest pole's time
+    constant.  For a DC motor that is the physics itself (the current is (v - Ke w) / R, and
+    K u - rpm is proportional to v - Ke w); for other models, an approximation.
+    """
+    if accel_limit_rpm_per_s is None:
+        return math.inf
+    if not (math.isfinite(accel_limit_rpm_per_s) and accel_limit_rpm_per_s > 0):
+        raise ValueError("the acceleration limit must be a positive number of rpm/s")
+    z = np.abs(np.linalg.eigvals(plant.a))
+    z = z[(z > 0) & (z < 1)]
+    k = dc_gain(plant)
+    if z.size == 0 or not (math.isfinite(k) and k > 0):
+        raise ValueError("an acceleration limit needs a stable plant with a positive DC gain")
+    tau_s = -plant.dt_s / math.log(float(z.max()))
+    return accel_limit_rpm_per_s * tau_s / k
+
+
 def simulate(plant: DiscretePlant, gains: SwarmGains, setpoint_q4, config: LoopConfig,
              step_rpm: float | None = None, record: bool = True,
              compiled: bool = True, start: OperatingPoint | None = None,
-             load_duty=None) -> LoopRun:
+             load_duty=None, headroom_duty: float = math.inf) -> LoopRun:
     """Run the loop for every gain set in ``gains`` over the setpoint sequence.
 
     Parameters
@@ -319,6 +342,9 @@ def simulate(plant: DiscretePlant, gains: SwarmGains, setpoint_q4, config: LoopC
         A load at the plant's input, in duty (fraction): added to the applied duty before the
         plant, per control step (shape (T,)) or from step 0 on (a scalar).  A hill is a
         negative step of it: the motor needs more duty for the same speed.  None: no load.
+    headroom_duty : float
+        The power stage's current limit (`current_headroom_duty`): the plant's input (duty
+        and load) is at most its speed over the DC gain plus this.  inf: no limit.
     """
     if abs(plant.dt_s - config.dt_s) > 1e-12:
         raise ValueError("the plant was discretised at another rate than the loop's")
@@ -337,7 +363,10 @@ def simulate(plant: DiscretePlant, gains: SwarmGains, setpoint_q4, config: LoopC
         np.asarray(load_duty, dtype=float), (steps,)).copy()
     if not np.all(np.isfinite(load)):
         raise ValueError("load_duty must be finite")
-    args = _kernel_args(plant, gains, sp, n_sp, config, step_rpm, traces, start, load)
+    if not headroom_duty > 0:
+        raise ValueError("headroom_duty must be > 0")
+    args = _kernel_args(plant, gains, sp, n_sp, config, step_rpm, traces, start, load,
+                        headroom_duty)
     if compiled and jit.COMPILED:
         _lockstep(*args)
     else:  # in plain Python, candidate by candidate on Python numbers is the fastest
@@ -352,7 +381,8 @@ def simulate(plant: DiscretePlant, gains: SwarmGains, setpoint_q4, config: LoopC
                    duty.reshape(shape).astype(np.int64) if record else None, config, metrics)
 
 
-def _kernel_args(plant, gains, sp, n_sp, config, step_rpm, traces, start, load) -> list:
+def _kernel_args(plant, gains, sp, n_sp, config, step_rpm, traces, start, load,
+                 headroom_duty=math.inf) -> list:
     """`_loop`'s arguments: flat arrays, outputs and scratch included.  No step (``step_rpm``
     None) is passed as a step to the start's own speed, which the kernel does not measure."""
     if len(load) < sp.shape[0]:  # the kernels index it unchecked, one value a step
@@ -370,7 +400,9 @@ def _kernel_args(plant, gains, sp, n_sp, config, step_rpm, traces, start, load) 
             np.zeros(traces), np.zeros(traces, dtype=np.int64), np.zeros(traces, dtype=np.int64),
             np.full(n * _METRICS, np.nan), x.ravel(),
             np.full(n * (delay + 1), start.rpm_q4, dtype=np.int64),
-            np.array([start.rpm if step_rpm is None else step_rpm, config.dt_s, start.rpm]),
+            np.array([start.rpm if step_rpm is None else step_rpm, config.dt_s, start.rpm,
+                      1.0 / dc_gain(plant) if math.isfinite(headroom_duty) else 0.0,
+                      headroom_duty]),
             np.ascontiguousarray(load, dtype=float)]
 
 
@@ -381,15 +413,16 @@ def _loop(a, b, c, sp_q4, coef, cfg, rpm_out, meas_out, duty_out, table, x, pend
     n = len(coef) // _COEFS
     for j in range(n):
         _run(j, n, a, b, c, sp_q4, coef, cfg, rpm_out, meas_out, duty_out, table, x, pending,
-             rt[0], rt[1], rt[2], load)
+             rt[0], rt[1], rt[2], load, rt[3], rt[4])
 
 
 @jit.kernel
 def _run(j, n, a, b, c, sp_q4, coef, cfg, rpm_out, meas_out, duty_out, table, x, pending,
-         step_rpm, dt_s, from_rpm, load):
+         step_rpm, dt_s, from_rpm, load, inv_gain, headroom):
     """Candidate ``j`` from its start (rest, or steady at ``from_rpm``): plant, quantised and
-    delayed measurement, `_pid_step`, `_output`, the load added before the plant; figures of
-    the step to ``step_rpm``."""
+    delayed measurement, `_pid_step`, `_output`, the load added before the plant, the power
+    stage's current limit (``headroom`` over ``rpm * inv_gain``); figures of the step to
+    ``step_rpm``."""
     steps, delay, lo, hi, n_sp, duty_slew = cfg[0], cfg[1], cfg[2], cfg[3], cfg[6], cfg[7]
     order = len(b)
     xo = 2 * j * order  # this candidate's plant state, then its scratch copy
@@ -428,7 +461,9 @@ def _run(j, n, a, b, c, sp_q4, coef, cfg, rpm_out, meas_out, duty_out, table, x,
         if measure:
             acc = _track(acc, k, k * dt_s, (taken_q4 / RPM_ONE - from_rpm) / step_size, duty,
                          lo, hi)
-        _plant_step(a, b, x, xo, order, duty * _DUTY_LSB + load[k])
+        u = duty * _DUTY_LSB + load[k]
+        top = rpm * inv_gain + headroom
+        _plant_step(a, b, x, xo, order, top if u > top else u)
     if measure:
         _track_finish(acc, dt_s, table, j * _METRICS)
 
@@ -449,7 +484,7 @@ def _lockstep(a, b, c, sp_q4, coef, cfg, rpm_out, meas_out, duty_out, table, x, 
     order = len(b)
     steps, delay, lo, hi, pole, slew = cfg[0], cfg[1], cfg[2], cfg[3], cfg[4], cfg[5]
     n_sp, duty_slew, start_q4, start_q27 = cfg[6], cfg[7], cfg[8], cfg[9]
-    step_rpm, dt_s, from_rpm = rt[0], rt[1], rt[2]
+    step_rpm, dt_s, from_rpm, inv_gain, headroom = rt[0], rt[1], rt[2], rt[3], rt[4]
     measure = step_rpm != from_rpm
     step_size = step_rpm - from_rpm if measure else 1.0
     record = len(duty_out) > 0
@@ -502,7 +537,9 @@ def _lockstep(a, b, c, sp_q4, coef, cfg, rpm_out, meas_out, duty_out, table, x, 
                  kc[7, j]), pole, slew, lo, hi, sp_q12[j], prev_q4[j], d_q27[j], i_q27[j],
                 setpoint[j], taken[slot, j])
             duty[j] = _output(request, duty[j], hi, duty_slew)
-            u[j] = duty[j] * _DUTY_LSB + load_k
+            top = rpm[j] * inv_gain + headroom  # the power stage's current limit
+            u_j = duty[j] * _DUTY_LSB + load_k
+            u[j] = top if u_j > top else u_j
         if measure:
             t_s = k * dt_s
             for j in range(n):

@@ -56,9 +56,14 @@ _POLL_S = 0.1
               help="Cut the power at this simulated time (s); repeatable.")
 @click.option("--power-off", type=click.FloatRange(0), default=0.5, show_default=True,
               help="Seconds the power stays off after a cut.")
+@click.option("--grade-step-at", type=click.FloatRange(0), default=None,
+              help="Road plant: the grade steps to --grade-percent at this simulated time (s), "
+                   "a torque step on the wheel (a hill's foot).")
+@click.option("--grade-percent", type=click.FloatRange(-100, 100), default=None,
+              help="The grade after --grade-step-at (%, positive uphill).")
 def command(plant, params, realtime, speed, seed, board_dir, fresh, firmware_dir, rate_hz, baud,
             duration, hall_dropout, hall_glitch, serial_corrupt, serial_drop, brake_at,
-            power_cut_at, power_off) -> None:
+            power_cut_at, power_off, grade_step_at, grade_percent) -> None:
     """Run the firmware in the MicroPython unix port against a motor model, served on a pty.
 
     Simulated time runs at --speed times the wall clock (1x by default: the host's timeouts,
@@ -71,12 +76,18 @@ def command(plant, params, realtime, speed, seed, board_dir, fresh, firmware_dir
         raise HostError("--realtime runs at 1x: leave out --speed")
     if fresh and board_dir:
         raise HostError("--fresh and --board-dir exclude each other")
+    if (grade_step_at is None) != (grade_percent is None):
+        raise HostError("--grade-step-at and --grade-percent go together")
+    if grade_step_at is not None and plant != "road":
+        raise HostError(f"--grade-step-at needs --plant road (the {plant} plant has no road)")
     options = _plant_options(plant, params)
     folder = None if fresh else (board_dir or board_folder.default_board_dir())
     sim = Emulator(plant=plant, seed=seed, board_dir=folder, speed=speed, rate_hz=rate_hz,
                    baud=baud, firmware_src=firmware_dir, plant_options=options)
     _schedule_faults(sim, hall_dropout, hall_glitch, serial_corrupt, serial_drop, brake_at,
                      power_cut_at, power_off)
+    if grade_step_at is not None:
+        sim.grade_step(grade_percent, at_s=grade_step_at)
     from hil_sim import registry
 
     reboots: list[int] = []  # SIGUSR1 only records; the serve loop acts between two periods

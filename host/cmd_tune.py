@@ -138,6 +138,10 @@ def _parse_relay(text: str | None) -> zn.Ultimate | None:
               show_default=True, help="The board's duty limit (firmware Config.duty_max_pct).")
 @click.option("--duty-slew-pct-per-s", type=int, default=FirmwareConfig.duty_slew_pct_per_s,
               show_default=True, help="The board's duty slew (Config.duty_slew_pct_per_s).")
+@click.option("--accel-limit-rpm-per-s", "accel_limit", type=float, default=None,
+              help="The power stage's current limit, as the motor's acceleration at it (rpm/s, "
+                   "the slope of a current-limited start in a log: `host step` prints it); the "
+                   "loop scored limits the plant's input accordingly (docs/tuning.md).")
 @click.option("--delay", "delay_samples", type=int, default=1, show_default=True,
               help="The loop's own delay in control periods (measurement + computation); "
                    "the plant's dead time (model.json dead_time_s) is added to it.")
@@ -151,7 +155,7 @@ def _parse_relay(text: str | None) -> zn.Ultimate | None:
 @click.option("--force", is_flag=True, help="Tune a model that failed identify's fit gate.")
 def command(model_path, method, objective, setpoint_rpm, from_rpm, horizon_s, max_ms,
             hill_duty, noise_rpm, pole_pairs, hall_avg, edge_jitter_us, relay_text, seed, runs,
-            rate_hz, d_filter_hz, duty_max_pct, duty_slew_pct_per_s, delay_samples,
+            rate_hz, d_filter_hz, duty_max_pct, duty_slew_pct_per_s, accel_limit, delay_samples,
             bounds_text, max_overshoot, out_path, plot_path, as_json, force):
     """Tune the speed PID for MODEL.json on the firmware's fixed-point loop."""
     bounds = _parse_bounds(bounds_text)
@@ -168,6 +172,12 @@ def command(model_path, method, objective, setpoint_rpm, from_rpm, horizon_s, ma
     ride = _ride(model, hill_duty, noise_rpm, pole_pairs, hall_avg, edge_jitter_us, from_rpm)
     problem = _problem(model, objective, setpoint_rpm, horizon_s, config, max_overshoot,
                        from_rpm, max_ms, ride, plant_delay)
+    if accel_limit is not None:
+        problem = dataclasses.replace(problem, accel_limit_rpm_per_s=accel_limit)
+        try:
+            problem.headroom_duty()
+        except ValueError as exc:
+            raise HostError(f"--accel-limit-rpm-per-s {accel_limit:g}: {exc}") from exc
     problem, results, ff_runs, widened = _run_methods(problem, model, method, bounds, seed,
                                                       runs, relay, quiet=as_json)
     best = _choose(problem, results)
@@ -393,6 +403,8 @@ def _gains_doc(problem, results, best, sha, ff_runs: FireflyRuns | None, widened
                  "hill_duty": problem.ride.hill_duty, "noise_rpm": problem.ride.noise_rpm,
                  "plant_delay_samples": plant_delay,
                  "loop_delay_samples": problem.config.delay_samples}
+    if problem.accel_limit_rpm_per_s is not None:
+        objective["accel_limit_rpm_per_s"] = problem.accel_limit_rpm_per_s
     if problem.objective == "ride":
         objective.update(hill_weight=problem.ride.hill_weight,
                          noise_weight=problem.ride.noise_weight)
@@ -437,7 +449,10 @@ def _print_report(problem, results, best, model, ff_runs: FireflyRuns | None, wi
                   if plant_delay else "")
                + f", D filter {c.d_filter_hz} Hz, duty 0..{c.out_max_q27 / DUTY_ONE:.4g} "
                f"slewed {c.duty_slew_q27 / DUTY_ONE:.4g}/step ({c.duty_slew_pct_per_s} %/s), "
-               "fixed point as firmware.pid + failsafe.output")
+               "fixed point as firmware.pid + failsafe.output"
+               + (f"; current limit: {problem.accel_limit_rpm_per_s:g} rpm/s, the plant's "
+                  f"input at most rpm/K + {problem.headroom_duty():.3g}"
+                  if problem.accel_limit_rpm_per_s is not None else ""))
     if cont.finite:
         click.echo(f"continuous model: Ku {cont.ku:.4g}, Pu {cont.pu_s:.4g} s")
     else:

@@ -104,7 +104,8 @@ class Problem:
     ``limits`` are the hard limits, in the cost as a steep penalty and in
     `Evaluation.feasible` (None: the paper's problem, no hard limits, every stable set
     feasible); ``ride`` the ride objective's scenario (its noise and hill are also what
-    ``evaluate(..., full=True)`` reports).
+    ``evaluate(..., full=True)`` reports); ``accel_limit_rpm_per_s`` the power stage's current
+    limit as the motor's acceleration at it (`closedloop.current_headroom_duty`; None: none).
     """
 
     plant: discrete.DiscretePlant
@@ -116,9 +117,14 @@ class Problem:
     from_rpm: float = 0.0
     limits: Limits | None = None
     ride: Ride = field(default_factory=Ride)
+    accel_limit_rpm_per_s: float | None = None
 
     def setpoint_q4(self) -> np.ndarray:
         return closedloop.step_setpoint_q4(self.setpoint_rpm, self.horizon_s, self.config)
+
+    def headroom_duty(self) -> float:
+        """The current limit's headroom on the plant's input (duty; inf: no limit)."""
+        return closedloop.current_headroom_duty(self.plant, self.accel_limit_rpm_per_s)
 
     def start(self) -> closedloop.OperatingPoint:
         """The steady state the step starts in (ValueError if the loop cannot hold it)."""
@@ -193,7 +199,8 @@ def evaluate(problem: Problem, gains: np.ndarray, record: bool = False,
     sg = closedloop.swarm_gains(q[:, 0], q[:, 1], q[:, 2], problem.config)
     start = problem.start()
     run = closedloop.simulate(problem.plant, sg, problem.setpoint_q4(), problem.config,
-                              step_rpm=problem.setpoint_rpm, record=record, start=start)
+                              step_rpm=problem.setpoint_rpm, record=record, start=start,
+                              headroom_duty=problem.headroom_duty())
     m = run.metrics
     ctl = sg.controller_tf()
     mg = discrete.margins(problem.plant, ctl, problem.config.delay_samples)
@@ -235,15 +242,39 @@ def _hill(problem: Problem, sg: closedloop.SwarmGains,
                          "limit")
     steps = int(round(problem.horizon_s * problem.config.rate_hz))
     run = closedloop.simulate(problem.plant, sg, np.full(steps, start.rpm_q4), problem.config,
-                              start=start, load_duty=problem.ride.hill_duty)
+                              start=start, load_duty=problem.ride.hill_duty,
+                              headroom_duty=problem.headroom_duty())
     measured = np.rint(np.clip(run.rpm * 16.0, -RPM_MAX_Q4, RPM_MAX_Q4)) / 16.0
-    dev = np.abs(measured - start.rpm_q4 / 16.0)
-    dt = problem.config.dt_s
-    band = HILL_RECOVERY_BAND * closedloop.dc_gain(problem.plant) * abs(problem.ride.hill_duty)
-    outside = dev > band
+    band = hill_band_rpm(closedloop.dc_gain(problem.plant), problem.ride.hill_duty)
+    return hill_metrics(measured, start.rpm_q4 / 16.0, band, problem.config.dt_s), run
+
+
+def hill(problem: Problem, gains: np.ndarray) -> tuple[HillMetrics, closedloop.LoopRun]:
+    """The hill of ``problem.ride`` for gain sets (rows kp, ki, kd, quantised as `evaluate`
+    does), from the step's operating point: the figures and the run."""
+    q = quantise(np.atleast_2d(gains))
+    sg = closedloop.swarm_gains(q[:, 0], q[:, 1], q[:, 2], problem.config)
+    return _hill(problem, sg, problem.start())
+
+
+def hill_band_rpm(dc_gain_rpm_per_duty: float, hill_duty: float) -> float:
+    """The recovery band: `HILL_RECOVERY_BAND` of the uncontrolled drop K |hill| (rpm)."""
+    return HILL_RECOVERY_BAND * abs(dc_gain_rpm_per_duty * hill_duty)
+
+
+def hill_metrics(measured_rpm: np.ndarray, hold_rpm: float, band_rpm: float,
+                 dt_s: float) -> HillMetrics:
+    """A hill's figures from the measured speed (rpm, (T,) or (T, N), one row a control
+    period from the load's first step) against the speed held, ``band_rpm`` the recovery band:
+    the tuner's prediction and `host step --hill`'s measurement are this one function."""
+    dev = np.abs(np.asarray(measured_rpm, float) - hold_rpm)
+    if dev.ndim == 1:
+        dev = dev[:, None]
+    steps = dev.shape[0]
+    outside = dev > band_rpm
     last = np.where(outside.any(axis=0), steps - 1 - np.argmax(outside[::-1], axis=0), -1)
-    recovery = np.where(last >= steps - 1, np.inf, (last + 1) * dt)
-    return HillMetrics(dev.sum(axis=0) * dt, dev.max(axis=0), recovery), run
+    recovery = np.where(last >= steps - 1, np.inf, (last + 1) * dt_s)
+    return HillMetrics(dev.sum(axis=0) * dt_s, dev.max(axis=0), recovery)
 
 
 def _hard_misses(m: closedloop.StepMetrics, mg: discrete.Margins,

@@ -1,13 +1,15 @@
 """The swarm simulator against firmware.pid and firmware.failsafe, step by step, and the
 paper's numbers."""
 
+import math
+
 import control
 import numpy as np
 import pytest
 
 from fakeboard import FakeBoard  # tests/firmware
 from firmware.app import App, Config
-from firmware.fixedpoint import DUTY_ONE, RPM_MAX_Q4
+from firmware.fixedpoint import DUTY_ONE, RPM_MAX_Q4, gain_to_q23
 from host import closedloop, discrete, jit
 from host.closedloop import LoopConfig
 
@@ -478,3 +480,36 @@ def test_stability_test_agrees_with_the_roots():
     with_one = np.array([np.convolve(p, [1.0, -1.0]) for p in polys])
     discrete._schur_cohn(with_one, np.ones(400, dtype=bool), got)
     assert np.array_equal(got, want)
+
+
+def test_the_current_limit_holds_the_acceleration_and_both_drivers_agree():
+    # the power stage's current limit as the tuner's loop has it: on a first order
+    # K/(tau s + 1) the input is at most rpm/K + a tau/K, so the speed rises at the rate a and
+    # no faster; inf is no limit (the same bits as without it); both drivers agree bit for bit
+    config = closedloop.LoopConfig()
+    k, tau, accel = 400.0, 0.5, 50.0
+    plant = discrete.discretise([k / tau], [1.0, 1.0 / tau], config.rate_hz)
+    headroom = closedloop.current_headroom_duty(plant, accel)
+    assert headroom == pytest.approx(accel * tau / k, rel=1e-9)
+    assert closedloop.current_headroom_duty(plant, None) == math.inf
+    gains = closedloop.swarm_gains(np.array([gain_to_q23(0.05)]), np.array([gain_to_q23(0.2)]),
+                                   np.array([0]), config)
+    start = closedloop.operating_point(plant, config, 100.0)
+    sp = closedloop.step_setpoint_q4(150.0, 2.0, config)
+    limited = closedloop.simulate(plant, gains, sp, config, step_rpm=150.0, start=start,
+                                  headroom_duty=headroom)
+    free = closedloop.simulate(plant, gains, sp, config, step_rpm=150.0, start=start)
+    same = closedloop.simulate(plant, gains, sp, config, step_rpm=150.0, start=start,
+                               headroom_duty=math.inf)
+    assert np.array_equal(free.rpm, same.rpm) and np.array_equal(free.duty_q27, same.duty_q27)
+    slope = np.diff(limited.rpm[:, 0]) * config.rate_hz
+    assert slope.max() <= accel * (1 + 1e-9)
+    assert slope[2:100].min() > 0.97 * accel  # at the limit for the first half second
+    assert limited.metrics.rise_time_s[0] > 2 * free.metrics.rise_time_s[0]
+    with pytest.raises(ValueError):
+        closedloop.current_headroom_duty(plant, -1.0)
+    for kernel in (closedloop._loop, closedloop._lockstep):
+        args = closedloop._kernel_args(plant, gains, sp, 1, config, 150.0, sp.shape[0], start,
+                                       np.zeros(sp.shape[0]), headroom)
+        kernel(*args)
+        assert np.array_equal(args[6], limited.rpm[:, 0]), kernel

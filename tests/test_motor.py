@@ -349,3 +349,29 @@ def test_road_grade_holds_or_rolls_back():
     # a hill start: the motor's torque breaks away forward
     _run(steep, 1.0, 4.0)
     assert steep.omega_rad_s > 0
+
+
+def test_a_grade_step_is_the_same_road_from_then_on_and_the_linear_model_is_its_slope():
+    # Motor.set_grade (host sim --grade-step-at): from the step on, the motor runs as one built
+    # on the new grade from the same state; the bench has no road to tilt
+    stepped, built = Motor(P, RoadLoad()), None
+    _run(stepped, 0.6, 3.0)
+    built = copy.deepcopy(stepped)
+    stepped.set_grade(2.0)
+    built.load = RoadLoad(grade_percent=2.0)
+    built._derive(P, built.load)
+    assert stepped._tg == pytest.approx(RoadLoad(grade_percent=2.0).grade_nm)
+    _run(stepped, 0.6, 1.0)
+    _run(built, 0.6, 1.0)
+    assert stepped.omega_rad_s == built.omega_rad_s and stepped.i_a == built.i_a
+    with pytest.raises(ValueError, match="road"):
+        Motor(P).set_grade(1.0)
+    with pytest.raises(ValueError, match="grade_percent"):
+        stepped.set_grade(math.nan)
+    # small_signal_tf: its DC gain is the steady slope, its poles the motor's at that speed
+    w = stepped.omega_rad_s
+    num, den = stepped.small_signal_tf(w)
+    assert num[0] / den[-1] == pytest.approx(stepped.small_signal_gain_rpm_per_duty(w), rel=1e-12)
+    bench = Motor(P)
+    assert np.sort(np.roots(bench.small_signal_tf(0.0)[1])) == pytest.approx(
+        np.sort(bench.eigenvalues_per_s), rel=1e-9)

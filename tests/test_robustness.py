@@ -164,6 +164,17 @@ def test_sim_bad_parameters_are_one_line_before_anything_starts(tmp_path, args, 
     assert not board.exists()  # nothing flashed, nothing locked
 
 
+@pytest.mark.parametrize("args, words", [
+    (("--grade-step-at", "5"), ("go together",)),
+    (("--grade-percent", "4"), ("go together",)),
+    (("--grade-step-at", "5", "--grade-percent", "4"), ("--plant road", "bench")),
+])
+def test_sim_grade_step_errors_are_one_line_before_anything_starts(tmp_path, args, words):
+    board = tmp_path / "board"
+    one_line_error(run("sim", "--board-dir", str(board), *args), *words)
+    assert not board.exists()
+
+
 def test_sim_parameters_reach_the_emulators_plant(monkeypatch):
     import hil_sim.emulator
 
@@ -355,7 +366,7 @@ OUTPUT_RECIPES = {
 INPUT_OPTIONS = {("push", "--method"), ("sim", "--set"), ("sim", "--firmware"),
                  ("tune", "--bounds"), ("tune", "--relay"), ("trial", "--method"),
                  ("trial", "--model"), ("dashboard", "--model"), ("dashboard", "--gains"),
-                 ("push", "--model")}
+                 ("push", "--model"), ("step", "--model")}
 # outputs written only from a running page (the dashboard's record button: tests/test_dashboard.py
 # records a run log through it), not by a command that ends
 INTERACTIVE_OUTPUTS = {("dashboard", "--out-dir")}

@@ -1,0 +1,230 @@
+"""Hills and the current limit on the emulator's road plant, through the pty, with the commands
+a user types: `host step --hill` (the load step the firmware runs) and `host sim
+--grade-step-at/--grade-percent` (a real torque step on the wheel), measured beside what the
+tuner predicts on the road motor's own linearised model (`hil_sim.motor.Motor.small_signal_tf`,
+so the model is exact and what is left is the loop).
+
+The 10 rpm step of a fast set (the road demo's kind) runs into the power stage's 20 A limit: the
+tuner's linear loop predicts it 5x too good, and with the limit as the motor's acceleration at it
+(`--accel-limit-rpm-per-s`, (Kt i_max - T_load) / J at R0) within 20 %.
+"""
+
+from __future__ import annotations
+
+import json
+import select
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from hosttools import ROOT, gains, host, one_line_error
+
+from hil_sim.motor import RPM_PER_RAD_S, Motor, MotorParams, RoadLoad
+from host import gainsfile, modelfile, tuning
+from host.runlog import read_run
+
+SPEED = 2  # simulated seconds per wall second (the emulator keeps it on a loaded machine)
+R0, R1, HILL = 150.0, 160.0, -0.05
+FAST_Q23 = (2543631, 22045682, 21)  # `host tune` ride set for this model (kp 0.303, ki 2.63)
+GENTLE_Q23 = (83886, 167772, 0)  # kp 0.01, ki 0.02: a hill that dips 1.7 rpm
+# 1 % grade: m g sin(atan 0.01) r = 3.24 N m, through R / (Kt V_bus) (1 - dead band): 0.051 duty
+GRADE_PERCENT = 1.0
+
+
+def _road_physics() -> tuple[Motor, float, float]:
+    """The road motor, its acceleration at the current limit at R0 (rpm/s), and the duty a
+    1 % grade is worth."""
+    motor = Motor(MotorParams(), RoadLoad())
+    p, load = motor.params, motor.load
+    w0 = R0 / RPM_PER_RAD_S
+    t_load = (p.coulomb_nm + load.rolling_nm + p.b_nm_s_per_rad * w0 + load.drag_nm_s2 * w0 ** 2)
+    j = p.j_kg_m2 + load.inertia_kg_m2
+    accel = (p.kt_nm_per_a * p.i_max_a - t_load) / j * RPM_PER_RAD_S
+    grade_nm = RoadLoad(grade_percent=GRADE_PERCENT).grade_nm
+    duty = grade_nm * p.r_ohm * (1 - p.dead_band_duty) / (p.kt_nm_per_a * p.v_bus_v)
+    return motor, accel, duty
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    out = tmp_path_factory.mktemp("road")
+    motor, _, _ = _road_physics()
+    num, den = motor.small_signal_tf(R0 / RPM_PER_RAD_S)
+    k = num[0] / den[-1]
+    modelfile.write_model(out / "model.json", modelfile.Model(
+        num=num, den=den, sample_rate_hz=200.0, operating_point_duty=R0 / k,
+        operating_point_rpm=R0, fit_estimation_percent=100.0, fit_validation_percent=100.0))
+    gainsfile.write(out / "fast.json", gains(*FAST_Q23, gm_db=21.0, pm_deg=55.0))
+    gainsfile.write(out / "gentle.json", gains(*GENTLE_Q23, gm_db=20.0, pm_deg=60.0))
+    return out
+
+
+def _sim(*extra: str) -> tuple[subprocess.Popen, str]:
+    sim = subprocess.Popen([sys.executable, "-m", "host", "sim", "--plant", "road", "--fresh",
+                            "--speed", str(SPEED), *extra], cwd=ROOT, stdout=subprocess.PIPE,
+                           stderr=subprocess.PIPE, text=True)
+    port = sim.stdout.readline().strip()
+    assert port.startswith("/dev/"), sim.stderr.read()
+    return sim, port
+
+
+def _close(sim: subprocess.Popen) -> str:
+    sim.send_signal(signal.SIGINT)
+    try:
+        return sim.communicate(timeout=20)[1]
+    except subprocess.TimeoutExpired:
+        sim.kill()
+        return ""
+
+
+@pytest.fixture(scope="module")
+def measured(files):
+    """Each measurement once on one emulated road: {name: `host step --json` output}."""
+    _, accel, _ = _road_physics()
+    sim, port = _sim()
+    runs = {}
+    model = ("--model", str(files / "model.json"))
+    limit = ("--accel-limit-rpm-per-s", f"{accel:.4g}")
+    try:
+        for name, gain_file, args in (
+                ("step", "fast.json", ("--rpm", str(R1), *model, *limit)),
+                ("step, no limit", "fast.json", ("--rpm", str(R1), *model)),
+                ("hill", "gentle.json", ("--hill", str(HILL), *model, *limit))):
+            pushed = host("push", port, str(files / gain_file))
+            assert pushed.returncode == 0, pushed.stderr
+            r = host("step", port, "--from-rpm", str(R0), "--seconds", "3", *args, "--json",
+                     "-o", str(files / f"{len(runs)}.csv"), timeout=180)
+            assert r.returncode == 0, r.stderr
+            runs[name] = json.loads(r.stdout)
+        runs["hill log"] = str(files / "2.csv")
+        (files / "measured.json").write_text(json.dumps(runs))
+        runs["table"] = host("step", port, "--from-rpm", str(R0), "--hill", str(HILL), "--seconds",
+                             "1", *model, "-o", str(files / "t.csv"), timeout=180).stdout
+    finally:
+        _close(sim)
+    return runs
+
+
+def test_the_current_limit_in_the_tuners_loop_predicts_the_road_step(measured):
+    got, fast = measured["step"], measured["step, no limit"]
+    _, accel, _ = _road_physics()
+    assert got["accel_max_rpm_per_s"] == pytest.approx(accel, rel=0.1)  # the log shows it
+    assert got["itae"] == pytest.approx(got["predicted"]["itae"], rel=0.2)
+    assert got["rise_time_s"] == pytest.approx(got["predicted"]["rise_time_s"], rel=0.2)
+    assert fast["itae"] > 3 * fast["predicted"]["itae"]  # the linear loop alone: far off
+
+
+def test_a_hill_on_the_board_is_the_predicted_one(measured):
+    got = measured["hill"]
+    pred = got["predicted"]
+    assert got["hill_max_dev_rpm"] > 1.0  # a dip the measurement resolves (1/16 rpm steps)
+    assert got["hill_iae_rpm_s"] == pytest.approx(pred["hill_iae_rpm_s"], rel=0.2)
+    assert got["hill_max_dev_rpm"] == pytest.approx(pred["hill_max_dev_rpm"], rel=0.2)
+    assert abs(got["hill_recovery_s"] - pred["hill_recovery_s"]) <= 0.2 * pred["hill_recovery_s"]
+    log = read_run(measured["hill log"])
+    assert log.meta["test"] == "hill" and np.all(log.setpoint_rpm == R0)  # the setpoint held
+    table = measured["table"]
+    assert "measured" in table and "predicted" in table and "rpm s" in table
+
+
+def test_a_grade_step_on_the_emulated_road_is_the_hill_it_is_worth(files):
+    """A 1 % grade on the wheel (a torque step) at the loop held at R0 through `host serve`:
+    the speed's deviation is the tuner's prediction for the duty load the grade is worth."""
+    _, _, grade_duty = _road_physics()
+    t_grade_s = 80.0  # of simulated time: the wheel at R0 (from rest at ~10 rpm/s) and steady
+    sim, port = _sim("--grade-step-at", str(t_grade_s), "--grade-percent", str(GRADE_PERCENT))
+    serve = hold = rec = None
+    events = ""
+    try:
+        pushed = host("push", port, str(files / "gentle.json"))
+        assert pushed.returncode == 0, pushed.stderr
+        serve = subprocess.Popen([sys.executable, "-m", "host", "serve", port], cwd=ROOT,
+                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        url = serve.stdout.readline().strip()
+        assert url.startswith("socket://"), serve.stderr.read()
+        # the capture first: its decimation 1 is the server's; setpoint's 10 is a multiple
+        rec = subprocess.Popen([sys.executable, "-m", "host", "capture", url, "-o",
+                                str(files / "grade.csv")], cwd=ROOT, stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True)
+        _wait_file(files / "grade.csv", 60.0)
+        hold = subprocess.Popen([sys.executable, "-m", "host", "setpoint", url, str(R0)],
+                                cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        events = _wait_for(sim, "grade: ", 240.0)  # the emulator's own clock says when
+        time.sleep(4.0 / SPEED * 2)  # and 4 s of board time after it, at half speed or better
+        rec.send_signal(signal.SIGINT)  # Ctrl-C ends an open-ended capture normally
+        _, err = rec.communicate(timeout=30)
+        assert rec.returncode == 0, err
+    finally:
+        for proc in (rec, hold, serve):
+            if proc is not None:
+                proc.send_signal(signal.SIGINT)
+                try:
+                    proc.communicate(timeout=20)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+        events += _close(sim)
+    assert f"grade: 0 -> {GRADE_PERCENT:g} %" in events
+    log = read_run(files / "grade.csv")
+    dev = log.rpm - R0
+    # the step is where the dip starts: the last time at R0 before the speed leaves it by 0.5 rpm
+    # the grade is where the speed, steady at R0 for 5 s (within 0.25 rpm), dips below it by
+    # 0.5 rpm: from the last sample at R0 before that (the spin-up from rest comes first)
+    steady = [k for k in np.nonzero(dev < -0.5)[0]
+              if log.t_s[k] > 5.0 and np.all(np.abs(dev[(log.t_s > log.t_s[k] - 5.0)
+                                                     & (log.t_s < log.t_s[k] - 0.5)]) <= 0.25)]
+    assert steady, "the speed was never steady at R0 before a dip"
+    left = steady[0]
+    at = left - int(np.argmax(dev[left::-1] >= 0))
+    t = log.t_s[at:] - log.t_s[at]
+    grid = np.arange(0.0, min(t[-1], 3.0), 1 / 200)
+    speed = np.interp(grid, t, log.rpm[at:])
+    problem = tuning.Problem(*_model_problem(files), ride=tuning.Ride(hill_duty=-grade_duty))
+    pred, _ = tuning.hill(problem, np.array([GENTLE_Q23]) / 2**23)
+    got = tuning.hill_metrics(speed, R0, tuning.hill_band_rpm(1.0, 0.0), 1 / 200)
+    assert got.iae_rpm_s[0] == pytest.approx(pred.iae_rpm_s[0], rel=0.2)
+    assert got.max_dev_rpm[0] == pytest.approx(pred.max_dev_rpm[0], rel=0.2)
+
+
+def _wait_for(sim: subprocess.Popen, text: str, timeout_s: float) -> str:
+    """The emulator's event lines up to the first holding ``text`` (AssertionError after
+    ``timeout_s`` of wall time without it)."""
+    seen, deadline = "", time.monotonic() + timeout_s
+    while text not in seen:
+        left = deadline - time.monotonic()
+        assert left > 0 and select.select([sim.stderr], [], [], left)[0], seen
+        line = sim.stderr.readline()
+        assert line, seen  # the emulator ended
+        seen += line
+    return seen
+
+
+def _wait_file(path, timeout_s: float) -> None:
+    """Until the run log at ``path`` holds a row (its capture streams)."""
+    deadline = time.monotonic() + timeout_s
+    while not _rows(path):
+        assert time.monotonic() < deadline, f"{path} never had a row"
+        time.sleep(0.1)
+
+
+def _rows(path) -> bool:
+    text = path.read_text() if path.exists() else ""
+    return "\nt_s," in text and text.split("\nt_s,", 1)[1].count("\n") >= 2
+
+
+def _model_problem(files) -> tuple:
+    from host import closedloop, discrete
+
+    model = modelfile.read_model(files / "model.json")
+    plant = discrete.discretise(model.num, model.den, 200)
+    return plant, closedloop.LoopConfig(), R0, 3.0, "itae", tuning.Constraints(), R0
+
+
+def test_hill_errors_are_one_line(files):
+    for args, words in ((("--rpm", "160", "--hill", "-0.05"), ("not both",)),
+                        (("--hill", "-0.05"), ("--from-rpm",)),
+                        (("--from-rpm", "150", "--hill", "0.9"), ("--hill 0.9",)),
+                        (("--from-rpm", "150"), ("--rpm", "--hill"))):
+        one_line_error(host("step", "/dev/ebike-tune-no-such-port", *args), *words)
