@@ -13,8 +13,9 @@ Two step tests, each tuned for and measured the same way: the paper's step from 
 ``--rpm`` with the paper's objective (``--objective itae``; its duty sits at the 95 % limit and
 the motor at its current limit, which no linear model has: it measures the actuator), then the
 ride objective (the default) at ``--small-from-rpm``: its small step to ``--small-rpm`` from the
-loop held steady, inside the limits, which measures the tuning.  The ride's hill IAE, Ms and
-duty noise are the tuner's predictions (a hill on the board is not measured here).
+loop held steady, inside the limits, which measures the tuning; and its hill, the load step the
+board runs (`host step --from-rpm R0 --hill DUTY`), measured beside the tuner's hill IAE.  Ms and
+duty noise are the tuner's predictions.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from host import plots
 
 FIGURES = (("rise_time_s", "rise s"), ("settling_time_s", "settle s"),
            ("overshoot_percent", "overshoot %"), ("itae", "ITAE s^2"), ("peak_duty", "peak duty"))
-# predicted by the tuner only: the board's hill is not measured here
+# predicted by the tuner (the hill's IAE measured beside it where the demo ran the hill)
 PREDICTED = (("hill_iae_rpm_s", "hill IAE rpm s"), ("ms", "Ms"), ("duty_noise", "duty noise"))
 
 
@@ -123,11 +124,16 @@ def small_signal(port: str, out: pathlib.Path, small,
          seconds, "-o", str(out / "gains_small.json"), "--plot", str(out / "tune_small.png"))
     gains = json.loads((out / "gains_small.json").read_text())
     measured = {}
+    hill = str(gains["objective"].get("hill_duty", -0.05))
     for method in stepped(gains, wanted):
-        _say(f"push the {method} gains and run the {r0} -> {r1} rpm step")
+        _say(f"push the {method} gains, run the {r0} -> {r1} rpm step and a {hill} duty hill "
+             f"at {r0} rpm")
         measured[method] = push_and_step(
             port, out, method, ("--from-rpm", r0, "--rpm", r1, "--seconds", seconds),
             "_small")
+        measured[method]["hill"] = host(
+            "step", port, "--from-rpm", r0, "--hill", hill, "--seconds", seconds, "-o",
+            str(out / f"hill_{method}.csv"), "--json", json_out=True) or {}
     return {"gains": gains, "measured": measured}
 
 
@@ -158,12 +164,14 @@ def table(gains: dict, measured: dict) -> str:
              f"0..{objective['horizon_s']:g} s",
              f"{'method':>18} " + " ".join(f"{label:>22}" for _, label in FIGURES)
              + " ".join(f"{label:>15}" for _, label in PREDICTED)
-             + "   (measured on the emulator / predicted by the tuner; the last three "
+             + "   (measured on the emulator / predicted by the tuner; Ms and duty noise "
                "predicted)"]
     for method, row in gains["methods"].items():
         got = measured.get(method, {})
         cells = [f"{_fmt(got.get(key))} / {_fmt(row.get(key))}" for key, _ in FIGURES]
-        cells += [f"{_fmt(row.get(key)):>15}" for key, _ in PREDICTED]
+        hill = got.get("hill", {})  # measured where the demo ran the hill on the board
+        cells += [((f"{_fmt(hill[key])} / " if key in hill else "") + _fmt(row.get(key)))
+                  .rjust(15) for key, _ in PREDICTED]
         mark = (" (forced)" if got.get("forced") else "") + (
             " * chosen" if method == gains["method"] else "")
         lines.append(f"{method:>18} " + " ".join(f"{c:>22}" for c in cells[:len(FIGURES)])
