@@ -8,8 +8,10 @@ import numpy as np
 import pytest
 
 from fakeboard import FakeBoard  # tests/firmware
-from firmware.app import App, Config
-from firmware.fixedpoint import DUTY_ONE, RPM_MAX_Q4, gain_to_q23
+from firmware.app import App
+from firmware.config import Config
+from firmware.fixedpoint import DUTY_ONE, RPM_MAX_Q4
+from firmware.fixedpoint_host import gain_to_q23
 from host import jit
 from host.tuning import closedloop, discrete, kernels, loopconfig, metrics, operating
 from host.tuning.loopconfig import LoopConfig
