@@ -67,6 +67,21 @@ def test_a_step_from_an_operating_point_is_tuned_and_recorded(motor_model, capsy
     assert abs(rest["steady_state_error"]) < 0.02
 
 
+def test_the_power_stages_current_limit_is_tuned_for_and_recorded(motor_model, capsys):
+    # 50 rpm/s on a 0.5 s lag of gain 400: the input at most rpm/400 + 0.0625; a 20 rpm step
+    # then takes 0.4 s at the limit, far longer than any rule set's unlimited rise
+    common = ["tune", motor_model, "--method", "rules", "--setpoint", "220", "--from-rpm",
+              "200", "--horizon", "2", "--json"]
+    assert main(common) == 0
+    free = json.loads(capsys.readouterr().out)
+    assert main([*common, "--accel-limit-rpm-per-s", "50"]) == 0
+    limited = json.loads(capsys.readouterr().out)
+    assert limited["objective"]["accel_limit_rpm_per_s"] == 50.0
+    assert "accel_limit_rpm_per_s" not in free["objective"]
+    for name, row in limited["methods"].items():
+        assert row["rise_time_s"] >= 0.8 * 20 / 50 > free["methods"][name]["rise_time_s"], name
+
+
 def test_json_output_is_the_gains_document(motor_model, capsys):
     assert main(["tune", motor_model, "--method", "rules", "--setpoint", "100", "--json",
                  "--objective", "iae"]) == 0
@@ -89,6 +104,7 @@ def test_json_output_is_the_gains_document(motor_model, capsys):
     (["--from-rpm", "390", "--setpoint", "395"], "needs duty 0.975"),  # DC gain 400, limit 95 %
     (["--from-rpm", "200", "--setpoint", "200"], "differ from the setpoint"),
     (["--from-rpm", "-1", "--setpoint", "200"], "--from-rpm -1"),
+    (["--accel-limit-rpm-per-s", "0"], "--accel-limit-rpm-per-s 0"),
 ])
 def test_bad_options_are_one_line_errors(motor_model, capsys, args, message):
     assert main(["tune", motor_model, "--method", "rules", *args]) == 1
