@@ -163,7 +163,7 @@ def table(gains: dict, measured: dict) -> str:
     lines = [f"objective: {objective['name']} = {objective['units']}, {step}, "
              f"0..{objective['horizon_s']:g} s",
              f"{'method':>18} " + " ".join(f"{label:>22}" for _, label in FIGURES)
-             + " ".join(f"{label:>15}" for _, label in PREDICTED)
+             + " " + " ".join(f"{label:>17}" for _, label in PREDICTED)
              + "   (measured on the emulator / predicted by the tuner; Ms and duty noise "
                "predicted)"]
     for method, row in gains["methods"].items():
@@ -171,11 +171,11 @@ def table(gains: dict, measured: dict) -> str:
         cells = [f"{_fmt(got.get(key))} / {_fmt(row.get(key))}" for key, _ in FIGURES]
         hill = got.get("hill", {})  # measured where the demo ran the hill on the board
         cells += [((f"{_fmt(hill[key])} / " if key in hill else "") + _fmt(row.get(key)))
-                  .rjust(15) for key, _ in PREDICTED]
+                  .rjust(17) for key, _ in PREDICTED]
         mark = (" (forced)" if got.get("forced") else "") + (
             " * chosen" if method == gains["method"] else "")
         lines.append(f"{method:>18} " + " ".join(f"{c:>22}" for c in cells[:len(FIGURES)])
-                     + " ".join(cells[len(FIGURES):]) + mark)
+                     + " " + " ".join(cells[len(FIGURES):]) + mark)
     best = min(measured, key=lambda m: measured[m].get("itae", float("inf")))
     lines.append(f"lowest measured ITAE: {best}")
     if "firefly" in measured and best != "firefly":
@@ -231,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
     _say("results: the step from rest (the paper's: duty and current limits)")
     print(table(result["gains"], result["measured"]))
     _say("results: the ride at the operating point (its small step inside the limits: the "
-         "tuning; hill and noise predicted)")
+         "tuning; its hill on the board too, measured / predicted; Ms and noise predicted)")
     print(table(result["small"]["gains"], result["small"]["measured"]))
     (args.out / "demo.json").write_text(json.dumps(result, indent=2) + "\n")
     print(f"\nplots: {args.out}/fit.png, tune.png, steps.png, tune_small.png, "
