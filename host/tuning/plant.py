@@ -100,3 +100,37 @@ def problem(model: Model, objective, setpoint_rpm, horizon_s, config, max_oversh
     except ValueError as exc:
         raise HostError(f"--from-rpm {from_rpm:g}: {exc}") from exc
     return problem
+
+
+def predict_step(model: Model, config: dict, q23: tuple[int, int, int], from_rpm: float,
+                 horizon_s: float, rpm: float | None = None, hill_duty: float | None = None,
+                 accel_limit: float | None = None) -> tuple[dict, float]:
+    """(figures, the model's DC gain) the tuner predicts for a board's gains ``q23`` on its
+    loop (``config``: the board's `host.board.motion.board_config`) and ``model``, the dead
+    time included: the setpoint step ``from_rpm`` -> ``rpm``, or the hill ``hill_duty`` at
+    ``from_rpm``, over ``horizon_s``; with the power stage's current limit ``accel_limit``
+    (rpm/s, `host.tuning.closedloop.current_headroom_duty`) when given.  ValueError if the
+    loop cannot be simulated there."""
+    from host.tuning import loopconfig
+
+    rate = config["rate_hz"]
+    loop = loopconfig.LoopConfig(rate_hz=rate, d_filter_hz=config["d_filter_hz"],
+                                 duty_max_pct=config["duty_max_pct"],
+                                 duty_slew_pct_per_s=config["duty_slew_pct_per_s"],
+                                 slew_rpm_per_s=config["slew_rpm_per_s"])
+    gains = np.array([q23], float) / (1 << 23)
+    plant = discrete.with_input_delay(discrete.discretise(model.num, model.den, rate),
+                                      int(round(model.dead_time_s * rate)))
+    k = operating.dc_gain(plant)
+    if hill_duty is None:
+        step = engine.Problem(plant, loop, rpm, horizon_s, from_rpm=from_rpm,
+                              accel_limit_rpm_per_s=accel_limit)
+        row = engine.evaluate(step, gains).metrics.row(0)
+        row["steady_state_error_rpm"] = row["steady_state_error"] * (rpm - from_rpm)
+        return row, k
+    hill = engine.Problem(plant, loop, from_rpm, horizon_s, from_rpm=from_rpm,
+                          ride=engine.Ride(hill_duty=hill_duty),
+                          accel_limit_rpm_per_s=accel_limit)
+    m, _ = engine.hill(hill, gains)
+    return ({"hill_iae_rpm_s": float(m.iae_rpm_s[0]), "hill_max_dev_rpm": float(m.max_dev_rpm[0]),
+             "hill_recovery_s": float(m.recovery_s[0])}, k)
