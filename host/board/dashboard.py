@@ -47,7 +47,7 @@ def predict(model: Model, gains: Gains, from_rpm: float, to_rpm: float,
     try:
         ev = engine.predict_step(model.num, model.den, loopconfig.from_gains(gains),
                                  [gains.kp, gains.ki, gains.kd], from_rpm, to_rpm, seconds,
-                                 record=True)
+                                 record=True, dead_time_s=model.dead_time_s)
     except ValueError as exc:
         raise HostError(f"cannot predict the step {from_rpm:g} -> {to_rpm:g} rpm: {exc}") from exc
     assert ev.run.rpm is not None

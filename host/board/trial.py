@@ -58,7 +58,8 @@ def predict(model: plant.Model, gains: gainsfile.Gains, q23: tuple[int, int, int
     from host.tuning import engine, loopconfig
 
     ev = engine.predict_step(model.num, model.den, loopconfig.from_gains(gains),
-                             [g / (1 << GAIN_Q) for g in q23], from_rpm, to_rpm, horizon_s)
+                             [g / (1 << GAIN_Q) for g in q23], from_rpm, to_rpm, horizon_s,
+                             dead_time_s=model.dead_time_s)
     margins = {"gain_margin_db": float(ev.margins.gain_margin_db[0]),
                "phase_margin_deg": float(ev.margins.phase_margin_deg[0])}
     return margins, ev.metrics.row(0)

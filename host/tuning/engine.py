@@ -189,11 +189,14 @@ def quantise(gains: np.ndarray) -> np.ndarray:
 
 
 def predict_step(num, den, config: loopconfig.LoopConfig, gains: np.ndarray, from_rpm: float,
-                 to_rpm: float, horizon_s: float, record: bool = False) -> Evaluation:
-    """One gain set (kp, ki, kd) on the continuous model num/den in the board's loop: the step
+                 to_rpm: float, horizon_s: float, record: bool = False,
+                 dead_time_s: float = 0.0) -> Evaluation:
+    """One gain set (kp, ki, kd) on the continuous model num/den, behind its ``dead_time_s``
+    (whole control periods, as the tuner scores it), in the board's loop: the step
     ``from_rpm`` (held steady; 0: rest) -> ``to_rpm``.  ValueError for a model or a loop the
     board could not run."""
-    plant = discrete.discretise(num, den, config.rate_hz)
+    plant = discrete.with_input_delay(discrete.discretise(num, den, config.rate_hz),
+                                      int(round(dead_time_s * config.rate_hz)))
     problem = Problem(plant, config, to_rpm, horizon_s, from_rpm=from_rpm)
     return evaluate(problem, np.asarray(gains, float).reshape(1, 3), record=record)
 

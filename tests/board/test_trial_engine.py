@@ -28,3 +28,22 @@ def test_a_step_like_its_prediction_is_kept_and_one_past_the_tolerance_is_not():
             + trial.TOLERANCE["overshoot_points"] + 0.1}
     assert "measured overshoot" in trial.verdict(over, STEP)
     assert "did not settle" in trial.verdict({**STEP, "settling_time_s": math.inf}, STEP)
+
+
+def test_the_prediction_is_of_the_model_behind_its_dead_time():
+    """push --model, trial --model and the dashboard score the gains on the plant the tuner
+    scored: the model's dead time included (its margins and its step)."""
+    import dataclasses
+
+    from host.tuning import plant
+    from tests.hosttools import gains, paper_model
+
+    paper = paper_model()
+    model = plant.Model(paper.num, paper.den, "0" * 64, operating_point_rpm=200.0)
+    late = dataclasses.replace(model, dead_time_s=0.04)
+    g = gains(244409, 114790, 41133)
+    q23 = (g.kp_q23, g.ki_q23, g.kd_q23)
+    m0, s0 = trial.predict(model, g, q23, 200.0, 210.0, 3.0)
+    m1, s1 = trial.predict(late, g, q23, 200.0, 210.0, 3.0)
+    assert m1["phase_margin_deg"] < m0["phase_margin_deg"] - 5
+    assert s1["overshoot_percent"] > s0["overshoot_percent"] + 2  # less damped behind it
