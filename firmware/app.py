@@ -250,6 +250,14 @@ class App:
             if cut:
                 self.pid.reset(rpm, 0)
                 return 0
+            a = self._gen.amp
+            a = a + a if a > 0 else -a - a
+            d = rpm - self._center
+            if d > a or d < -a:
+                # the speed left the test's envelope (2 x amplitude around where it started):
+                # the loop is not the one to identify on; back to holding that speed
+                self._end_test()
+                return self._mode_duty(rpm, cut)
             return self.pid.step(sp, rpm)
         if mode == MODE_RELAY:
             r = self._relay
