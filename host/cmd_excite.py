@@ -63,7 +63,7 @@ class Excitation:
 
 
 def prbs(amplitude: float, order: int | None, seed: int, bit_ms: float, seconds: float,
-         rate_hz: int) -> Excitation:
+         rate_hz: int, target: int = protocol.TARGET_DUTY) -> Excitation:
     bit_steps = round(bit_ms * rate_hz / 1000)
     if not 1 <= bit_steps <= 1000:
         raise HostError(f"--bit-ms {bit_ms:g} is {bit_steps} control steps at {rate_hz} Hz "
@@ -78,32 +78,33 @@ def prbs(amplitude: float, order: int | None, seed: int, bit_ms: float, seconds:
     if not 1 <= seed < (1 << order):
         raise HostError(f"--seed {seed} must be 1..{(1 << order) - 1} for order {order}")
     period_s = ((1 << order) - 1) * bit_s
-    values = (protocol.TARGET_DUTY, _q15(amplitude), order, seed, bit_steps)
+    values = (target, _wire(amplitude, target), order, seed, bit_steps)
     return Excitation("prbs", protocol.T_PRBS, values, min(seconds, period_s),
                       {"prbs_order": order, "prbs_seed": seed, "prbs_bit_steps": bit_steps,
                        "prbs_bit_s": bit_s, "prbs_period_s": period_s})
 
 
-def step(amplitude: float, seconds: float) -> Excitation:
+def step(amplitude: float, seconds: float, target: int = protocol.TARGET_DUTY) -> Excitation:
     ms = round(seconds * 1000)
-    return Excitation("step", protocol.T_STEP, (protocol.TARGET_DUTY, _q15(amplitude), ms),
+    return Excitation("step", protocol.T_STEP, (target, _wire(amplitude, target), ms),
                       ms / 1000, {})
 
 
 def chirp(amplitude: float, f0_hz: float, f1_hz: float, seconds: float,
-          rate_hz: int) -> Excitation:
+          rate_hz: int, target: int = protocol.TARGET_DUTY) -> Excitation:
     for name, f in (("--f0", f0_hz), ("--f1", f1_hz)):
         if not 0.001 <= f < rate_hz / 2:
             raise HostError(f"{name} {f:g} Hz must be 0.001 Hz .. below half the "
                             f"{rate_hz} Hz control rate")
     ms = round(seconds * 1000)
-    values = (protocol.TARGET_DUTY, _q15(amplitude), round(f0_hz * 1000), round(f1_hz * 1000), ms)
+    values = (target, _wire(amplitude, target), round(f0_hz * 1000), round(f1_hz * 1000), ms)
     return Excitation("chirp", protocol.T_CHIRP, values, ms / 1000,
                       {"chirp_f0_hz": f0_hz, "chirp_f1_hz": f1_hz})
 
 
-def _q15(duty: float) -> int:
-    return round(duty * DUTY_Q15)
+def _wire(amplitude: float, target: int) -> int:
+    """The amplitude in the command's units: duty x 2**15, or rpm_q4 on the setpoint."""
+    return round(amplitude * (DUTY_Q15 if target == protocol.TARGET_DUTY else RPM_ONE))
 
 
 class Operating:
@@ -192,12 +193,13 @@ class Until:
 
 
 def _excitation(kind: str, amplitude: float, order: int | None, seed: int, bit_ms: float,
-                f0: float, f1: float, seconds: float, rate_hz: int) -> Excitation:
+                f0: float, f1: float, seconds: float, rate_hz: int,
+                target: int = protocol.TARGET_DUTY) -> Excitation:
     if kind == "prbs":
-        return prbs(amplitude, order, seed, bit_ms, seconds, rate_hz)
+        return prbs(amplitude, order, seed, bit_ms, seconds, rate_hz, target)
     if kind == "step":
-        return step(amplitude, seconds)
-    return chirp(amplitude, f0, f1, seconds, rate_hz)
+        return step(amplitude, seconds, target)
+    return chirp(amplitude, f0, f1, seconds, rate_hz, target)
 
 
 def _check_room(ex: Excitation, duty: float, amplitude: float) -> None:
@@ -214,6 +216,11 @@ def _check_room(ex: Excitation, duty: float, amplitude: float) -> None:
 @click.option("--chirp", "kind", flag_value="chirp", help="A linear sine sweep f0 -> f1.")
 @click.option("--amplitude", type=click.FloatRange(0, 0.5, min_open=True), default=0.15,
               show_default=True, help="Duty amplitude (fraction of full duty).")
+@click.option("--closed-loop", is_flag=True,
+              help="Excite the setpoint around a held speed, the board's loop closed "
+                   "(for the road), instead of the duty.")
+@click.option("--amplitude-rpm", type=click.FloatRange(0, 200, min_open=True), default=20.0,
+              show_default=True, help="Setpoint amplitude with --closed-loop (rpm).")
 @click.option("--duty", "--offset", "duty", type=click.FloatRange(0.02, DUTY_MAX), default=0.40,
               show_default=True, help="Operating duty to excite around.")
 @click.option("--setpoint-rpm", type=click.FloatRange(*RPM_LIMITS), default=None,
@@ -235,32 +242,69 @@ def _check_room(ex: Excitation, duty: float, amplitude: float) -> None:
 @click.option("-o", "--output", default="run.csv", show_default=True, help="Run log to write.")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON on stdout.")
 @click.option("--baud", default=115200, show_default=True, help="Line rate (ignored by USB CDC).")
-def command(port: str, kind: str, amplitude: float, duty: float, setpoint_rpm: float | None,
-            order: int | None, seed: int, bit_ms: float, f0: float, f1: float, seconds: float,
-            settle_s: float, settle_timeout_s: float, output: str, as_json: bool,
-            baud: int) -> None:
-    """Excite the motor on PORT open loop (duty) and record the run for `host identify`."""
+def command(port: str, kind: str, amplitude: float, closed_loop: bool, amplitude_rpm: float,
+            duty: float, setpoint_rpm: float | None, order: int | None, seed: int, bit_ms: float,
+            f0: float, f1: float, seconds: float, settle_s: float, settle_timeout_s: float,
+            output: str, as_json: bool, baud: int) -> None:
+    """Excite the motor on PORT (the duty, open loop; or the setpoint with --closed-loop) and
+    record the run for `host identify`."""
+    if closed_loop:
+        return _closed_loop(port, baud, kind, amplitude_rpm, duty, setpoint_rpm, order, seed,
+                            bit_ms, f0, f1, seconds, settle_s, settle_timeout_s, output, as_json)
     with linkmod.Link(port, baud) as lnk:
         info = linkmod.hello(lnk)
         ex = _excitation(kind, amplitude, order, seed, bit_ms, f0, f1, seconds, info.rate_hz)
         failed = True
         try:
-            point = Operating(lnk, info, settle_s, settle_timeout_s)
-            found = point.hold(setpoint_rpm) if setpoint_rpm else point.find(duty)
-            _check_room(ex, found[2], amplitude)
-            sp, rpm, held = point.steady(found, amplitude)
-            _check_room(ex, held, amplitude)
-            meta = {"test": "excite", "excitation": ex.kind, "target": "duty",
-                    "amplitude_duty": amplitude, "offset_duty": round(held, 6),
-                    "operating_setpoint_rpm": sp, "operating_rpm": round(rpm, 4),
-                    "duration_s": ex.duration_s, **ex.meta}
-            until = Until(lnk, ex, 1 / info.rate_hz)
-            summary, code = capture.record(lnk, info, output, None, extra_meta=meta,
-                                           on_start=until.start, watch=until,
-                                           expected_s=ex.duration_s)
+            summary, code, held = run_open_loop(lnk, info, ex, amplitude, setpoint_rpm, duty,
+                                                settle_s, settle_timeout_s, output)
             failed = False
         finally:
             settle.finish(lnk, stop_test=True, failed=failed)
+    _report(summary, code, ex, held, as_json)
+
+
+def run_open_loop(lnk: linkmod.Link, info: linkmod.BoardInfo, ex: Excitation, amplitude: float,
+                  setpoint_rpm: float | None, duty: float, settle_s: float,
+                  settle_timeout_s: float, output: str) -> tuple[dict, int, float]:
+    """Find and hold the operating point, steady, then record ``ex`` on the duty: (capture
+    summary, interruption exit status, the duty held).  The caller puts the motor to rest."""
+    point = Operating(lnk, info, settle_s, settle_timeout_s)
+    found = point.hold(setpoint_rpm) if setpoint_rpm else point.find(duty)
+    _check_room(ex, found[2], amplitude)
+    sp, rpm, held = point.steady(found, amplitude)
+    _check_room(ex, held, amplitude)
+    meta = {"test": "excite", "excitation": ex.kind, "target": "duty",
+            "amplitude_duty": amplitude, "offset_duty": round(held, 6),
+            "operating_setpoint_rpm": sp, "operating_rpm": round(rpm, 4),
+            "duration_s": ex.duration_s, **ex.meta}
+    until = Until(lnk, ex, 1 / info.rate_hz)
+    summary, code = capture.record(lnk, info, output, None, extra_meta=meta,
+                                   on_start=until.start, watch=until, expected_s=ex.duration_s)
+    return summary, code, held
+
+
+def _closed_loop(port: str, baud: int, kind: str, amplitude_rpm: float, duty: float,
+                 setpoint_rpm: float | None, order: int | None, seed: int, bit_ms: float,
+                 f0: float, f1: float, seconds: float, settle_s: float, settle_timeout_s: float,
+                 output: str, as_json: bool) -> None:
+    from host import setpoint_excite
+
+    with linkmod.Link(port, baud) as lnk:
+        info = linkmod.hello(lnk)
+        ex = _excitation(kind, amplitude_rpm, order, seed, bit_ms, f0, f1, seconds,
+                         info.rate_hz, protocol.TARGET_SETPOINT)
+        failed = True
+        try:
+            summary, code, held = setpoint_excite.run(lnk, info, ex, amplitude_rpm, setpoint_rpm,
+                                                      duty, settle_s, settle_timeout_s, output)
+            failed = False
+        finally:
+            settle.finish(lnk, stop_test=True, failed=failed)
+    _report(summary, code, ex, held, as_json)
+
+
+def _report(summary: dict, code: int, ex: Excitation, held: float, as_json: bool) -> None:
     summary.update(excitation=ex.kind, planned_s=round(ex.duration_s, 3),
                    offset_duty=round(held, 6))
     click.echo(json.dumps(summary) if as_json else capture.describe(summary),

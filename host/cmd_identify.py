@@ -29,13 +29,19 @@ from host.errors import HostError
 @click.option("--json", "as_json", is_flag=True, help="Print model.json instead of the table.")
 @click.option("--partial", "allow_partial", is_flag=True,
               help="Fit a log whose capture did not complete (Ctrl-C, a lost link).")
+@click.option("--method", type=click.Choice(["auto", "open-loop", "closed-loop"]),
+              default="auto", show_default=True,
+              help="open-loop: duty -> rpm as the free input; closed-loop: through the "
+                   "logged speed loop, from the setpoint; auto: closed-loop for a "
+                   "`host excite --closed-loop` log.")
 @click.pass_context
 def command(ctx: click.Context, run_csv: Path, poles: int, zeros: int, auto_order: bool,
             max_dead_time_s: float | None, output: Path, plot: Path | None, as_json: bool,
-            allow_partial: bool) -> None:
+            allow_partial: bool, method: str) -> None:
     """Fit G(s) = B(s)/A(s) from duty to rpm in RUN_CSV (first 2/3 fit, last 1/3 validate)."""
     from host import identify as idf
     from host import modelfile
+    from host.identify import closed_loop
     from host.identify.gate import partial_log
     from host.runlog import read_run
 
@@ -48,12 +54,24 @@ def command(ctx: click.Context, run_csv: Path, poles: int, zeros: int, auto_orde
     if partial and not allow_partial:
         raise HostError(f"{run_csv}: {partial}: a partial excitation fits a partial model "
                         "(--partial fits it anyway)")
+    through_loop = method == "closed-loop" or (method == "auto"
+                                               and closed_loop.is_closed_loop_log(run.meta))
+    if through_loop and not closed_loop.is_closed_loop_log(run.meta):
+        raise HostError(f"{run_csv}: not a `host excite --closed-loop` log (its header says "
+                        f"test {run.meta.get('test', '-')}, target "
+                        f"{run.meta.get('target', '-')}): no setpoint excitation to fit from")
     lost = run.columns.get("lost_before")
     record = _prepare(idf, run_csv, run.t_s, run.duty, run.rpm, lost)
     max_delay = idf.max_delay_samples(
         record, idf.DEAD_TIME_MAX_S if max_dead_time_s is None else max_dead_time_s)
-    result = _fit(idf, run_csv, record, poles, zeros, auto_order, max_delay)
-    model = _model(result, run_csv, idf.check_gate(result, run.meta, run.setpoint_rpm))
+    if through_loop:
+        result, loop_source = _fit_loop(closed_loop, run_csv, run, record, poles, zeros,
+                                        auto_order, max_delay)
+    else:
+        result, loop_source = _fit(idf, run_csv, record, poles, zeros, auto_order,
+                                   max_delay), None
+    model = _model(result, run_csv, idf.check_gate(result, run.meta, run.setpoint_rpm,
+                                                   through_loop), loop_source)
     try:
         modelfile.check(model)
     except ValueError as exc:
@@ -97,7 +115,23 @@ def _fit(idf, path: Path, record, poles: int, zeros: int, auto_order: bool, max_
         raise HostError(f"{path}: identification failed: {reason}") from exc
 
 
-def _model(result, run_csv: Path, gate_failures):
+def _fit_loop(closed_loop, path: Path, run, record, poles: int, zeros: int, auto_order: bool,
+              max_delay: int):
+    """`closed_loop.identify_log`, its failures as one line (see `_fit`)."""
+    import numpy as np
+
+    try:
+        with np.errstate(all="ignore"):
+            return closed_loop.identify_log(run.meta, run.t_s, run.setpoint_rpm, record, poles,
+                                            zeros, auto_order, max_delay)
+    except HostError as exc:
+        raise HostError(f"{path}: cannot identify through the loop: {exc}") from None
+    except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:
+        reason = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise HostError(f"{path}: identification failed: {reason}") from exc
+
+
+def _model(result, run_csv: Path, gate_failures, loop_source: dict | None = None):
     from host.modelfile import Model
 
     m, unc = result.model, result.model.uncertainty
@@ -108,6 +142,8 @@ def _model(result, run_csv: Path, gate_failures):
               "dead_time_samples": result.delay_samples,
               "tried": [{"poles": p, "zeros": z, "dead_time_samples": d, "validation_percent": v}
                         for p, z, d, v in result.candidates]}
+    if loop_source is not None:
+        source.update(loop_source)
     return Model(num=tuple(map(float, m.num)), den=tuple(map(float, m.den)),
                  sample_rate_hz=1.0 / m.dt_s, operating_point_duty=m.duty_ref,
                  operating_point_rpm=m.rpm_ref,
@@ -140,6 +176,7 @@ def _table(result, model, output: Path) -> str:
                                 f"rpm {model.operating_point_rpm:.4g}"),
             ("fit estimation", f"{model.fit_estimation_percent:.2f} %"),
             ("fit validation", f"{model.fit_validation_percent:.2f} %"),
+            ("method", model.source["method"]),
             ("samples", f"{result.split} fit + {len(result.record.duty) - result.split} "
                         f"validate at {model.sample_rate_hz:g} Hz"),
             ("fit gate", "passed" if not model.gate_failures else
@@ -173,7 +210,11 @@ def _plot(result, path: Path) -> None:
     ax_rpm.axvline(rec.t_s[split], color="k", ls=":", lw=0.8)
     ax_rpm.set_ylabel("rpm")
     ax_rpm.legend(loc="best", fontsize=8)
-    ax_duty.step(rec.t_s, rec.duty, where="post", lw=0.7)
+    ax_duty.step(rec.t_s, rec.duty, where="post", lw=0.7, label="measured")
+    duty_sim = getattr(result, "duty_sim", None)
+    if duty_sim is not None:  # through the loop: the duty is simulated too
+        ax_duty.step(rec.t_s, duty_sim, where="post", lw=0.7, label="simulated loop")
+        ax_duty.legend(loc="best", fontsize=8)
     ax_duty.set_ylabel("duty")
     ax_duty.set_xlabel("t (s)")
     fig.tight_layout()

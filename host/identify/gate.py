@@ -28,14 +28,18 @@ COMPLETED = "completed"  # host.capture's stop_reason of a capture that ran to i
 
 
 def check(result: Identification, meta: Mapping[str, str],
-          setpoint_rpm: np.ndarray | None = None) -> tuple[tuple[str, str], ...]:
+          setpoint_rpm: np.ndarray | None = None,
+          through_loop: bool = False) -> tuple[tuple[str, str], ...]:
     """The gate's failures for ``result`` of a log with metadata ``meta`` and setpoint column
-    ``setpoint_rpm``, as (check, reason) pairs; () when the model passes."""
+    ``setpoint_rpm``, as (check, reason) pairs; () when the model passes.  ``through_loop``:
+    the model was fitted through the logged controller (`host.identify.closed_loop`), which
+    is consistent under feedback, so a closed loop is no reason to refuse it."""
     failures = []
     fit = result.fit_validation_percent
     if not fit >= FIT_MIN_PERCENT:
         failures.append(("fit", f"validation fit {fit:.2f} % is below {FIT_MIN_PERCENT:g} %"))
-    closed = closed_loop(meta, setpoint_rpm, result.record.duty, result.record.rpm)
+    closed = None if through_loop else closed_loop(meta, setpoint_rpm, result.record.duty,
+                                                   result.record.rpm)
     if closed:
         failures.append(("closed_loop", closed))
     partial = partial_log(meta)
@@ -66,7 +70,8 @@ def closed_loop(meta: Mapping[str, str], setpoint_rpm: np.ndarray | None, duty: 
         nonzero = setpoint_rpm[setpoint_rpm != 0]
         kind = f"this {meta['test']} log" if meta.get("test") else "this log"
         return (f"the setpoint is {nonzero[0]:g} rpm in {kind}: the speed loop was closed; "
-                "identify from `host excite` (open loop on duty)")
+                "identify from `host excite` (open loop on duty), or fit a `host excite "
+                "--closed-loop` log through its loop (`host identify`'s default for one)")
     r2 = speed_explains_duty(duty, rpm)
     if r2 > CLOSED_LOOP_R2:
         return (f"the duty follows the speed as a controller drives it (partial R^2 {r2:.2f} > "
