@@ -15,7 +15,7 @@ from host.errors import HostError
 from host.identify import tall
 from host.identify.output_error import Refined, Structure, covariance, design, refine, regressors
 from host.identify.srivc import srivc
-from host.modelfile import PolesZeros
+from host.transfer import PolesZeros
 
 MAX_POLES = 6
 

@@ -1,0 +1,142 @@
+"""``host step PORT --rpm 250 [--from-rpm 200]``: a closed-loop step on the board, measured.
+
+From standstill (setpoint 0, then the motor still for ``--settle-s``), or with ``--from-rpm R0``
+from the loop holding R0 (setpoint R0, then the speed steady for ``--settle-s``: inside its band,
+its mean within ``--steady-rpm`` of R0 and not drifting, `host.board.settle`), the setpoint steps to
+``--rpm``; the capture engine of `host capture` records a little before the step and
+``--seconds`` of board time after it; the setpoint goes back to 0 whatever happens.  The figures
+are `host.tuning.closedloop`'s, the same the tuner predicts with (``host tune --from-rpm``),
+computed on the measured speed from the step on, relative to R0.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import click
+import numpy as np
+
+from firmware.fixedpoint import RPM_MAX_Q4, RPM_ONE
+from host import faults, plots
+from host.board import capture, experiments, motion, settle
+from host.board import link as linkmod
+from host.errors import HostError
+from host.files.runlog import read_run
+
+RPM_MAX = RPM_MAX_Q4 / RPM_ONE
+
+
+def _print_table(port: str, figures: dict) -> None:
+    r0, r1 = figures["from_rpm"], figures["setpoint_rpm"]
+    start = "from rest" if r0 == 0 else "from steady state"
+    click.echo(f"step on {port}: {r0:g} -> {r1:g} rpm {start}, measured over "
+               f"{figures['horizon_s']:.2f} s after the step (e = setpoint - rpm, "
+               f"r = the step {r1 - r0:g} rpm)")
+    for key, (label, unit) in experiments.FIGURES.items():
+        value = figures[key]
+        text = "not reached" if math.isinf(value) else f"{value:.4g}"
+        click.echo(f"  {label:40s} {text:>12s} {unit}")
+    if figures["lost_frames"]:
+        click.echo(f"  ({figures['lost_frames']} lost frames interpolated)")
+
+
+@click.command(name="step")
+@click.argument("port")
+@click.option("--rpm", type=click.FloatRange(0, RPM_MAX, min_open=True), required=True,
+              help="Setpoint of the step (rpm).")
+@click.option("--from-rpm", "from_rpm", type=click.FloatRange(0, RPM_MAX), default=0.0,
+              show_default=True, help="Hold this speed until steady, then step (0: from rest).")
+@click.option("--seconds", type=click.FloatRange(0, 600, min_open=True), default=8.0,
+              show_default=True, help="Board time recorded after the step.")
+@click.option("--settle-s", type=click.FloatRange(0.05, 60), default=None,
+              help="How long the motor must stand still (default "
+                   f"{experiments.STANDSTILL_WINDOW_S:g} s), or "
+                   "hold --from-rpm without drifting (default: --seconds, 1 to "
+                   f"{experiments.STEADY_WINDOW_MAX_S:g} s), before the step.")
+@click.option("--steady-rpm", type=float, default=None,
+              help="With --from-rpm: how close the mean speed must hold it, and how little it "
+                   "may drift, before the step (default "
+                   f"{experiments.STEADY_OF_STEP:.1%} of the step; "
+                   "widened to the speed's own noise).")
+@click.option("--settle-timeout-s", type=float, default=None,
+              help="Give up waiting after this long (default "
+                   f"{experiments.STANDSTILL_TIMEOUT_S:g} s for "
+                   f"standstill, {experiments.STEADY_TIMEOUT_S:g} s at --from-rpm).")
+@click.option("-o", "--output", default="step.csv", show_default=True, help="Run log to write.")
+@click.option("--plot", "plot_path", default=None, help="Also draw the response (png, svg, pdf).")
+@click.option("--json", "as_json", is_flag=True, help="Print the figures as JSON on stdout.")
+@click.option("--baud", default=115200, show_default=True, help="Line rate (ignored by USB CDC).")
+def command(port: str, rpm: float, from_rpm: float, seconds: float, settle_s: float | None,
+            steady_rpm: float | None, settle_timeout_s: float | None, output: str,
+            plot_path: str | None, as_json: bool, baud: int) -> None:
+    """Step the speed setpoint from standstill (or --from-rpm) to --rpm on the board at PORT
+    and measure it.
+
+    Prints rise time, settling time, overshoot, steady-state error, ITAE and IAE (normalised by
+    the step, over the recorded horizon); the setpoint is 0 again afterwards.
+    """
+    from_rpm = round(from_rpm * RPM_ONE) / RPM_ONE  # the setpoint the board holds
+    if steady_rpm is None:
+        steady_rpm = experiments.STEADY_OF_STEP * abs(rpm - from_rpm)
+    elif not (math.isfinite(steady_rpm) and steady_rpm > 0):
+        raise HostError(f"--steady-rpm {steady_rpm:g} must be a positive speed (rpm)")
+    if settle_s is None:
+        settle_s = (experiments.STANDSTILL_WINDOW_S if from_rpm == 0
+                    else min(max(seconds, experiments.STANDSTILL_WINDOW_S),
+                             experiments.STEADY_WINDOW_MAX_S))
+    if settle_timeout_s is not None and not (math.isfinite(settle_timeout_s)
+                                             and 0.1 <= settle_timeout_s <= 3600):
+        raise HostError(f"--settle-timeout-s {settle_timeout_s:g} must be 0.1 .. 3600 s")
+    if abs(rpm - from_rpm) < 0.5 / RPM_ONE:
+        raise HostError(f"--rpm {rpm:g} and --from-rpm {from_rpm:g} are the same: no step")
+    with linkmod.Link(port, baud) as lnk:
+        info = linkmod.hello(lnk)
+        config = motion.board_config(lnk)  # in rpm against the board's own limit
+        motion.check_setpoint(rpm, config)
+        motion.check_setpoint(from_rpm, config, "--from-rpm")
+        failed: BaseException | None = None
+        try:
+            experiments.start_step(lnk, info, from_rpm, settle_s, steady_rpm, settle_timeout_s)
+            summary, code = capture.record(
+                lnk, info, output, None, extra_meta={"test": "step", "step_rpm": rpm,
+                                                     "step_from_rpm": from_rpm,
+                                                     "step_seconds": seconds},
+                watch=experiments.StepWatch(lnk, rpm, seconds))
+        except BaseException as exc:
+            failed = exc
+            raise
+        finally:
+            _to_rest(lnk, failed)
+    click.echo(capture.describe(summary), err=True)
+    if code:
+        raise click.exceptions.Exit(code)
+    capture.ended_early(summary, (capture.COMPLETED,))
+    run = read_run(output)
+    cut = faults.blocking(int(np.bitwise_or.reduce(run.columns["faults"].astype(np.int64))))
+    if cut:  # the board cut the duty during the step: the figures would measure the cut
+        raise HostError(f"board on {port} latched a fault during the step: "
+                        f"{faults.explain(cut, port)} ({output} holds the run)")
+    figures = experiments.step_figures(run, rpm, info.rate_hz, from_rpm)
+    if plot_path:
+        plots.step_run(plot_path, run, f"step {from_rpm:g} -> {rpm:g} rpm ({port})")
+    if as_json:
+        click.echo(json.dumps({k: (None if isinstance(v, float) and math.isinf(v) else v)
+                               for k, v in figures.items()}))
+    else:
+        _print_table(port, figures)
+    capture.check_losses(summary)
+
+
+def _to_rest(lnk: linkmod.Link, failed: BaseException | None) -> None:
+    """Setpoint 0 and stream off whatever happened; a failure to do so is reported, beside
+    the failure of the step if there was one (the user must know the motor may still run)."""
+    failures = settle.to_rest(lnk, stop_test=False)
+    if not failures:
+        return
+    rest = ("could not put the motor back to rest (" + "; ".join(failures)
+            + "): set the setpoint to 0 by hand or cut the power")
+    if failed is None:
+        raise HostError(rest)
+    first = str(failed) if isinstance(failed, HostError) else type(failed).__name__
+    raise HostError(f"{first}; and then {rest}") from failed

@@ -1,0 +1,138 @@
+"""The speed loop the board runs, simulated for a whole swarm of gain sets at once.
+
+What is modelled, per control period ``dt = 1/rate_hz``:
+
+* the plant: the continuous duty -> rpm model under a zero-order hold, discretised exactly
+  (`host.tuning.discrete.discretise`); its state update is float64 (the plant is physics),
+  started at rest (0 rpm, 0 duty) or in steady state at an operating point
+  (`host.tuning.operating`);
+* the measurement: rpm quantised to ``rpm_q4`` (round half to even, clamped to the firmware's
+  range) and ``delay_samples`` control periods old when the controller uses it (default 1: the
+  board measures, then computes, and the duty it computes from one period's speed acts during
+  the next; 1 stands for one sample of measurement or of computation delay, 2 for both);
+* the controller: `firmware.pid.Pid.step` line by line (`kernels.pid_step`) on the firmware's
+  own per-step integers (`firmware.pid.step_coefficients`, `firmware.pid.slew_step_q12`):
+  clamps, conditional-integration anti-windup, derivative on measurement with its filter,
+  output limits and setpoint slew;
+* the output stage: `firmware.failsafe.Failsafe.output` without a cut (`kernels.output`): the
+  duty limit, then the duty slew from the previous applied duty, except that a request <= 0 is
+  0 at once.  The limit and slew are `firmware.app.duty_limits_q27` of the firmware's `Config`
+  (95 %, 1000 %/s: 5 % per step at 200 Hz), as in the board's speed mode
+  ``fs.output(pid.step(target, rpm), 0)``.  ``tests/tuning/test_closedloop.py`` proves every
+  applied duty equal to the firmware modules'.  Not modelled: the failsafes' cuts (brake,
+  over-speed, stall), which end a step test rather than shape it.
+
+The step itself is `host.tuning.kernels`; `simulate` runs it compiled (`kernels.lockstep`) or
+as plain Python (`kernels.loop`) on the same arguments (`_kernel_args`), to the same bits.
+A run from an operating point R0 (`host.tuning.operating.OperatingPoint`) starts as the board
+is after holding R0 for long: the plant at the equilibrium of the duty u0 = R0 / DC gain,
+every pending measurement at R0, the Pid as after ``Pid.reset(rpm_q4(R0), duty_q27(u0))``
+(integral u0, D state 0) and the failsafe's last applied duty u0.  Its figures are of the
+change R0 -> R1 (see `host.tuning.metrics.StepMetrics`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from firmware.fixedpoint import RPM_ONE
+from firmware.pid import slew_step_q12
+from host import jit
+from host.tuning import kernels, loopconfig, metrics, operating
+from host.tuning.discrete import DiscretePlant
+
+
+def simulate(plant: DiscretePlant, gains: loopconfig.SwarmGains, setpoint_q4,
+             config: loopconfig.LoopConfig, step_rpm: float | None = None, record: bool = True,
+             compiled: bool = True, start: operating.OperatingPoint | None = None,
+             load_duty=None) -> metrics.LoopRun:
+    """Run the loop for every gain set in ``gains`` over the setpoint sequence.
+
+    Parameters
+    ----------
+    plant : DiscretePlant
+        Discretised at ``config.rate_hz`` (checked).
+    gains : loopconfig.SwarmGains
+        N gain sets, from `loopconfig.swarm_gains` with the same ``config``.
+    setpoint_q4 : array_like of int
+        Setpoint per control step in rpm_q4, shape (T,) (shared) or (T, N).
+    config : loopconfig.LoopConfig
+    step_rpm : float, optional
+        When given (> 0), the run is a step from ``start`` (rest by default) to ``step_rpm``
+        and its `metrics.StepMetrics` are measured as it runs (``metrics.LoopRun.metrics``).
+    record : bool
+        Keep the (T, N) traces; False saves their memory when only the metrics are wanted.
+    compiled : bool
+        False runs the reference `kernels.loop` as plain Python, candidate by candidate (the
+        same results; for tests and the benchmark's baseline), as True does without numba.
+    start : operating.OperatingPoint, optional
+        The steady state the run starts in (`operating.operating_point`); None: at rest.
+    load_duty : float or array_like of float, optional
+        A load at the plant's input, in duty (fraction): added to the applied duty before the
+        plant, per control step (shape (T,)) or from step 0 on (a scalar).  A hill is a
+        negative step of it: the motor needs more duty for the same speed.  None: no load.
+    """
+    if abs(plant.dt_s - config.dt_s) > 1e-12:
+        raise ValueError("the plant was discretised at another rate than the loop's")
+    start = operating.operating_point(plant, config, 0.0) if start is None else start
+    if step_rpm is not None and not (step_rpm > 0 and step_rpm != start.rpm):
+        raise ValueError("the step's setpoint must be > 0 rpm and differ from its start")
+    config.firmware_pid()  # validates the configuration like the board would
+    config.firmware_output()
+    sp = np.asarray(setpoint_q4, dtype=np.int64)
+    steps, n = sp.shape[0], gains.size
+    n_sp = 1 if sp.ndim == 1 else sp.shape[1]
+    if n_sp not in (1, n):
+        raise ValueError("setpoint_q4 must have shape (T,) or (T, N)")
+    traces = steps * n if record else 0
+    load = np.zeros(steps) if load_duty is None else np.broadcast_to(
+        np.asarray(load_duty, dtype=float), (steps,)).copy()
+    if not np.all(np.isfinite(load)):
+        raise ValueError("load_duty must be finite")
+    args = _kernel_args(plant, gains, sp, n_sp, config, step_rpm, traces, start, load)
+    if compiled and jit.COMPILED:
+        kernels.lockstep(*args)
+    else:  # in plain Python, candidate by candidate on Python numbers is the fastest
+        args = [a.tolist() for a in args]  # Python ints and floats, not numpy scalars
+        jit.plain(kernels.loop)(*args)
+    rpm, meas, duty, table = (np.asarray(a) for a in args[6:10])
+    figures = (metrics.StepMetrics.from_table(table.reshape(n, kernels.METRICS)) if step_rpm
+               else None)
+    shape = (steps, n)
+    return metrics.LoopRun(np.arange(steps) * config.dt_s,
+                           rpm.reshape(shape) if record else None,
+                           meas.reshape(shape).astype(np.int64) if record else None,
+                           duty.reshape(shape).astype(np.int64) if record else None, config,
+                           figures)
+
+
+def _kernel_args(plant, gains, sp, n_sp, config, step_rpm, traces, start, load) -> list:
+    """`kernels.loop`'s arguments: flat arrays, outputs and scratch included.  No step
+    (``step_rpm`` None) is passed as a step to the start's own speed, which the kernel does not
+    measure."""
+    if len(load) < sp.shape[0]:  # the kernels index it unchecked, one value a step
+        raise ValueError(f"load_duty: {len(load)} values for {sp.shape[0]} steps")
+    n, order, delay = gains.size, plant.order, config.delay_samples
+    cfg = np.array([sp.shape[0], delay, config.out_min_q27, config.out_max_q27,
+                    gains.pole_q14, slew_step_q12(config.slew_rpm_per_s, config.rate_hz),
+                    n_sp, config.duty_slew_q27, start.rpm_q4, start.duty_q27], dtype=np.int64)
+    x = np.zeros((n, 2, order))
+    x[:, 0, :] = start.x  # each candidate's plant state; its scratch copy stays 0
+    return [np.ascontiguousarray(plant.a, dtype=float).ravel(),
+            np.ascontiguousarray(plant.b[:, 0], dtype=float),
+            np.ascontiguousarray(plant.c[0], dtype=float),
+            np.ascontiguousarray(sp).ravel(), gains.packed(), cfg,
+            np.zeros(traces), np.zeros(traces, dtype=np.int64), np.zeros(traces, dtype=np.int64),
+            np.full(n * kernels.METRICS, np.nan), x.ravel(),
+            np.full(n * (delay + 1), start.rpm_q4, dtype=np.int64),
+            np.array([start.rpm if step_rpm is None else step_rpm, config.dt_s, start.rpm]),
+            np.ascontiguousarray(load, dtype=float)]
+
+
+def step_setpoint_q4(setpoint_rpm: float, horizon_s: float,
+                     config: loopconfig.LoopConfig) -> np.ndarray:
+    """The setpoint ``setpoint_rpm`` from t = 0 on, in rpm_q4, one value per control step: a
+    step from wherever the run starts (`simulate`'s ``start``)."""
+    steps = int(round(horizon_s * config.rate_hz))
+    q4 = int(round(setpoint_rpm * RPM_ONE))
+    return np.full(steps, q4, dtype=np.int64)
