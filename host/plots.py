@@ -161,3 +161,22 @@ def demo_bode(out: pathlib.Path, gains: dict, methods: list[str]) -> None:
     fig.suptitle(f"loop gain at {rate_hz} Hz (identified plant, firmware controller, 1 sample "
                  "delay)")
     save(fig, out / "bode.png", dpi=100)
+
+
+def survey(entries: list[dict], path: str | os.PathLike[str]) -> None:
+    """`host survey`: DC gain, slowest pole and dead time of each speed's model against speed."""
+    plt = _pyplot()
+    speed = [e["setpoint_rpm"] for e in entries]
+    fig, (ax_gain, ax_pole, ax_dead) = plt.subplots(3, 1, sharex=True, figsize=(7, 7))
+    ax_gain.errorbar(speed, [e["dc_gain"] for e in entries],
+                     yerr=[e["dc_gain_std"] or 0.0 for e in entries], marker="o")
+    ax_gain.set_ylabel("DC gain (rpm/duty)")
+    ax_pole.plot(speed, [max(p[0] for p in e["poles"]) for e in entries], marker="o")
+    ax_pole.set_ylabel("slowest pole (1/s)")
+    ax_dead.plot(speed, [e["dead_time_s"] * 1e3 for e in entries], marker="o")
+    ax_dead.set_ylabel("dead time (ms)")
+    ax_dead.set_xlabel("speed (rpm)")
+    for ax in (ax_gain, ax_pole, ax_dead):
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    save(fig, path, dpi=110)

@@ -18,6 +18,7 @@ from host.errors import HostError
 from host.files.runlog import RunLog
 
 DUTY_Q15 = 1 << 15
+DUTY_MAX = 0.95  # the firmware's output limit (firmware.app Config.duty_max_pct)
 OPERATING_TOLERANCE_DUTY = 0.02
 OPERATING_ITERATIONS = 4
 SEARCH_WINDOW_S = 1.0  # each trial point of the search holds still this long (at most)
@@ -155,6 +156,36 @@ class Operating:
                 nxt = sp + (duty - d) * (sp - sp0) / (d - d0)
             points.append(self.hold(min(max(nxt, RPM_LIMITS[0]), RPM_LIMITS[1])))
         return min(points, key=lambda pt: abs(pt[2] - duty))
+
+
+def check_room(ex: Excitation, duty: float, amplitude: float) -> None:
+    """HostError unless a duty excitation of ``amplitude`` around ``duty`` stays in 0..DUTY_MAX
+    (the board refuses one that would clip)."""
+    low = duty if ex.kind == "step" else duty - amplitude
+    if low < 0 or duty + amplitude > DUTY_MAX:
+        raise HostError(f"{ex.kind} of +-{amplitude:g} duty around {duty:.3f} would leave "
+                        f"0..{DUTY_MAX:g}: lower --amplitude or move the operating point")
+
+
+def run_open_loop(lnk: linkmod.Link, info: linkmod.BoardInfo, ex: Excitation, amplitude: float,
+                  setpoint_rpm: float | None, duty: float, settle_s: float,
+                  settle_timeout_s: float, output: str) -> tuple[dict, int, float]:
+    """Find and hold the operating point, steady, then record ``ex`` on the duty into
+    ``output``: (capture summary, interruption exit status, the duty held).  The caller puts
+    the motor back to rest (`host.board.settle.finish`) whatever happens."""
+    point = Operating(lnk, info, settle_s, settle_timeout_s)
+    found = point.hold(setpoint_rpm) if setpoint_rpm else point.find(duty)
+    check_room(ex, found[2], amplitude)
+    sp, rpm, held = point.steady(found, amplitude)
+    check_room(ex, held, amplitude)
+    meta = {"test": "excite", "excitation": ex.kind, "target": "duty",
+            "amplitude_duty": amplitude, "offset_duty": round(held, 6),
+            "operating_setpoint_rpm": sp, "operating_rpm": round(rpm, 4),
+            "duration_s": ex.duration_s, **ex.meta}
+    until = Until(lnk, ex, 1 / info.rate_hz)
+    summary, code = capture.record(lnk, info, output, None, extra_meta=meta,
+                                   on_start=until.start, watch=until, expected_s=ex.duration_s)
+    return summary, code, held
 
 
 class Until:

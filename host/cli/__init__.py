@@ -23,6 +23,7 @@ COMMANDS = {
     "monitor": "host.cli.monitor",
     "identify": "host.cli.identify",
     "excite": "host.cli.excite",
+    "survey": "host.cli.survey",
     "tune": "host.cli.tune",
     "autotune": "host.cli.autotune",
     "push": "host.cli.push",

@@ -34,16 +34,8 @@ import click
 from firmware import protocol_host as protocol
 from host.board import capture, experiments, settle
 from host.board import link as linkmod
-from host.errors import HostError
 
-DUTY_MAX = 0.95  # the firmware's output limit (firmware.app Config.duty_max_pct)
-
-
-def _check_room(ex: experiments.Excitation, duty: float, amplitude: float) -> None:
-    low = duty if ex.kind == "step" else duty - amplitude
-    if low < 0 or duty + amplitude > DUTY_MAX:
-        raise HostError(f"{ex.kind} of +-{amplitude:g} duty around {duty:.3f} would leave "
-                        f"0..{DUTY_MAX:g}: lower --amplitude or move the operating point")
+DUTY_MAX = experiments.DUTY_MAX
 
 
 @click.command(name="excite")
@@ -94,19 +86,8 @@ def command(port: str, kind: str, amplitude: float, closed_loop: bool, amplitude
                                     info.rate_hz)
         failed = True
         try:
-            point = experiments.Operating(lnk, info, settle_s, settle_timeout_s)
-            found = point.hold(setpoint_rpm) if setpoint_rpm else point.find(duty)
-            _check_room(ex, found[2], amplitude)
-            sp, rpm, held = point.steady(found, amplitude)
-            _check_room(ex, held, amplitude)
-            meta = {"test": "excite", "excitation": ex.kind, "target": "duty",
-                    "amplitude_duty": amplitude, "offset_duty": round(held, 6),
-                    "operating_setpoint_rpm": sp, "operating_rpm": round(rpm, 4),
-                    "duration_s": ex.duration_s, **ex.meta}
-            until = experiments.Until(lnk, ex, 1 / info.rate_hz)
-            summary, code = capture.record(lnk, info, output, None, extra_meta=meta,
-                                           on_start=until.start, watch=until,
-                                           expected_s=ex.duration_s)
+            summary, code, held = experiments.run_open_loop(
+                lnk, info, ex, amplitude, setpoint_rpm, duty, settle_s, settle_timeout_s, output)
             failed = False
         finally:
             settle.finish(lnk, stop_test=True, failed=failed)

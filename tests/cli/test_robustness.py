@@ -348,6 +348,7 @@ OUTPUT_RECIPES = {
                                               "{out}"]),
     ("sim", "--board-dir"): ("board", ["--board-dir", "{out}", "--duration", "0.1"]),
     ("backup", "--output"): ("board.json", ["{port}", "-o", "{out}"]),
+    ("survey", "--out-dir"): ("survey", ["{port}", "--speeds", "100", "-o", "{out}"]),
     ("trial", "--output"): ("trial.csv", ["{port}", "{gains}", "--force", "--from-rpm", "100",
                                           "--seconds", "0.5", "-o", "{out}"]),
 }
@@ -355,7 +356,7 @@ OUTPUT_RECIPES = {
 INPUT_OPTIONS = {("push", "--method"), ("sim", "--set"), ("sim", "--firmware"),
                  ("tune", "--bounds"), ("tune", "--relay"), ("trial", "--method"),
                  ("trial", "--model"), ("dashboard", "--model"), ("dashboard", "--gains"),
-                 ("push", "--model")}
+                 ("push", "--model"), ("survey", "--speeds")}
 # outputs written only from a running page (the dashboard's record button:
 # tests/board/test_dashboard.py records a run log through it), not by a command that ends
 INTERACTIVE_OUTPUTS = {("dashboard", "--out-dir")}
