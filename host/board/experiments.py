@@ -18,7 +18,7 @@ from host.errors import HostError
 from host.files.runlog import RunLog
 
 DUTY_Q15 = 1 << 15
-DUTY_MAX = 0.95  # the firmware's output limit (firmware.app Config.duty_max_pct)
+DUTY_MAX = 0.95  # the firmware's output limit (firmware.config Config.duty_max_pct)
 OPERATING_TOLERANCE_DUTY = 0.02
 OPERATING_ITERATIONS = 4
 SEARCH_WINDOW_S = 1.0  # each trial point of the search holds still this long (at most)

@@ -33,7 +33,8 @@ from host.board import link as linkmod
 from host.errors import HostError
 
 FIRMWARE_SRC = pathlib.Path(firmware.__file__).resolve().parent
-HOST_ONLY = ("main.py", "manifest.py", "protocol_host.py")  # not in /firmware (docs: RAM)
+# not in /firmware (docs/firmware.md, "RAM")
+HOST_ONLY = ("main.py", "manifest.py", "protocol_host.py", "fixedpoint_host.py")
 MARCH = {"rp2": "armv6m", "esp32": "xtensawin"}
 MPY_QUERY = "getattr(__import__('sys').implementation, '_mpy', 0)"  # 0: older than 1.19
 BOOT_TIMEOUT_S = 20.0  # USB re-enumeration and MicroPython's boot
@@ -273,11 +274,12 @@ def wait_for_firmware(port: str, baud: int, timeout_s: float | None = None) -> l
 
 
 def check_version(info: linkmod.BoardInfo, port: str) -> None:
-    from firmware.version import VERSION
+    from firmware.version import MAJOR, MINOR, PATCH
 
-    if info.firmware_version != VERSION or info.protocol_version != protocol.VERSION:
+    flashed = f"{MAJOR}.{MINOR}.{PATCH}"  # as BoardInfo formats the board's reply
+    if info.firmware_version != flashed or info.protocol_version != protocol.VERSION:
         raise HostError(f"the board on {port} reports firmware {info.firmware_version} "
-                        f"(protocol {info.protocol_version}) after flashing {VERSION} "
+                        f"(protocol {info.protocol_version}) after flashing {flashed} "
                         f"(protocol {protocol.VERSION})")
 
 

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware.app import duty_limits_q27
+from firmware.config import duty_limits_q27
 from firmware.fixedpoint import DUTY_ONE, GAIN_Q
 from firmware.pid import POLE_Q, SP_SHIFT, slew_step_q12, step_coefficients
 from host import jit

@@ -7,8 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from firmware.app import Config as FirmwareConfig
-from firmware.app import duty_limits_q27
+from firmware.config import Config as FirmwareConfig
+from firmware.config import duty_limits_q27
 from firmware.failsafe import Failsafe
 from firmware.fixedpoint import DUTY_ONE, GAIN_Q, RPM_MAX_Q4
 from firmware.pid import POLE_Q, Pid, period_us, step_coefficients
@@ -19,7 +19,7 @@ from host.tuning.discrete import ControllerTf
 class LoopConfig:
     """How the board runs the loop: rate, derivative filter, delay, duty limit and slew.
 
-    The defaults are the firmware's (`firmware.app.Config`), in its units; ``delay_samples``
+    The defaults are the firmware's (`firmware.config.Config`), in its units; ``delay_samples``
     is the loop's delay (see the module docstring); ``out_min_q27`` the Pid's lower output
     limit (0 on the board).
     """
@@ -111,3 +111,11 @@ def swarm_gains(kp_q23, ki_q23, kd_q23, config: LoopConfig) -> SwarmGains:
     cols = np.array(rows, dtype=np.int64).reshape(len(rows), 12).T.copy()
     return SwarmGains(*cols[:7], pole_q14=int(cols[7][0]), kd_step=cols[8], e_lim_p=cols[9],
                       e_lim_i=cols[10], dy_lim=cols[11])
+
+
+def from_gains(gains) -> LoopConfig:
+    """The loop a gains file (`host.files.gainsfile.Gains`) was tuned for: its rate and filter,
+    its duty limit and slew where it records them (else the firmware's defaults)."""
+    extra = {k: v for k, v in (("duty_max_pct", gains.duty_max_pct),
+                               ("duty_slew_pct_per_s", gains.duty_slew_pct_per_s)) if v}
+    return LoopConfig(rate_hz=gains.rate_hz, d_filter_hz=gains.d_filter_hz, **extra)

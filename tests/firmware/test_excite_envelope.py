@@ -6,8 +6,11 @@ Plain functions and asserts only: tests/mp runs this file in both MicroPython po
 
 from fakeboard import Rig, rmdir_all, tmpdir
 from firmware import protocol_host as p
-from firmware.app import MODE_EXCITE, MODE_IDLE, MODE_SPEED, App, Config
-from firmware.fixedpoint import RPM_ONE, gain_to_q23
+from firmware.app import App
+from firmware.config import Config
+from firmware.fixedpoint import RPM_ONE
+from firmware.fixedpoint_host import gain_to_q23
+from firmware.protocol_host import MODE_EXCITE, MODE_IDLE, MODE_SPEED
 from heap import no_alloc
 
 _GAINS = (gain_to_q23(0.002), gain_to_q23(0.01), 0)

@@ -10,7 +10,7 @@ import json
 import numpy as np
 import pytest
 
-from firmware.app import Config
+from firmware.config import Config
 from firmware.excite import Prbs
 from firmware.fixedpoint import DUTY_ONE, RPM_ONE
 from host import identify as idf
