@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import os
+import queue
 from pathlib import Path
 
 import click
@@ -156,6 +157,8 @@ def _capture(port: str, baud: int, rpms: list[float], folder: Path, open_loop: b
                         summary, code, _ = setpoint_excite.run(
                             lnk, info, ex, amplitude_rpm, rpm, 0.0, settle_s, settle_timeout_s,
                             str(csv))
+                    lnk.request(protocol.T_STOP)  # the capture ends a little before the test
+                    _drain(lnk)  # its last frames must not open the next speed's stream
                     if code:
                         raise HostError("interrupted (Ctrl-C)")
                     capture.ended_early(summary, (capture.COMPLETED,))
@@ -168,6 +171,14 @@ def _capture(port: str, baud: int, rpms: list[float], folder: Path, open_loop: b
         finally:
             settle.finish(lnk, stop_test=True, failed=failed)
     return runs
+
+
+def _drain(lnk: linkmod.Link) -> None:
+    while True:
+        try:
+            lnk.telemetry.get_nowait()
+        except queue.Empty:
+            return
 
 
 def _table(entries: list[dict], folder: Path) -> str:
