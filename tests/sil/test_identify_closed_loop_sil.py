@@ -117,3 +117,31 @@ def test_a_host_killed_mid_excitation_leaves_the_board_at_rest(bench, tmp_path):
     assert cap.returncode == 0, cap.stderr
     after = read_run(tmp_path / "after.csv")
     assert after.duty.max() == 0 and after.setpoint_rpm.max() == 0
+
+
+def test_on_the_road_slow_bits_find_the_true_gain(tmp_path):
+    """The road: rider and bike, drag growing with speed, a 7 s mechanical time constant.
+    50 ms bits put too little of the PRBS below the plant's pole (docs/identification.md);
+    500 ms bits find the gain within 2 %."""
+    from hil_sim.plants import make_plant
+
+    sim = _sim("--plant", "road", "--seed", "1")
+    try:
+        port = sim.stdout.readline().strip()
+        assert port.startswith("/dev/"), sim.stderr.read()
+        csv, model = str(tmp_path / "road.csv"), str(tmp_path / "road.json")
+        r = host("excite", port, "--closed-loop", "--setpoint-rpm", "100", "--bit-ms", "500",
+                 "--seconds", "64", "--settle-timeout-s", "240", "-o", csv, timeout=400)
+        assert r.returncode == 0, r.stderr
+    finally:
+        _stop(sim)
+    ident = host("identify", csv, "--poles", "2", "--zeros", "1", "-o", model, timeout=300)
+    assert ident.returncode == 0, ident.stderr
+    doc = json.loads(open(model).read())
+    log = read_run(csv)
+    true_gain = make_plant("road", seed=1).small_signal_gain_rpm_per_duty(
+        float(log.meta["operating_rpm"]) / RPM_PER_RAD_S)
+    assert doc["dc_gain"] == pytest.approx(true_gain, rel=0.02)
+    assert doc["fit_percent"]["validation"] >= 95.0 and doc["gate"]["passed"]
+    print(f"[closed-loop] road DC gain {doc['dc_gain']:.2f} (true {true_gain:.2f}), "
+          f"validation fit {doc['fit_percent']['validation']:.2f} %")
