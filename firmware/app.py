@@ -92,7 +92,7 @@ class App:
         self.relay = Relay()
         self.trial = Trial(ms_steps(cfg.trial_osc_ms, per))
         self._gen = self._step  # type: Step | Prbs | Chirp
-        self._gen_duty = 1  # the running generator drives duty (1) or the setpoint (0)
+        self._gen_target = p.TARGET_DUTY  # what the running generator drives (protocol)
         self.mode = _MODE_IDLE
         self.liveness = 0
         self.rpm_q4 = 0
@@ -226,14 +226,17 @@ class App:
             if self._gen.done:
                 self._end_test()
                 return self._mode_duty(rpm, cut)
-            if self._gen_duty:
+            target = self._gen_target
+            if target == p.TARGET_DUTY:
                 self.pid.reset(rpm, self.duty_q27)  # tracks, for a bumpless return
                 return self._center + (off << DUTY_AMP_SHIFT)
-            sp = self._center + off
-            self.setpoint_q4 = sp
             if cut:
                 self.pid.reset(rpm, 0)
                 return 0
+            if target == p.TARGET_LOAD:  # the loop holds its setpoint against a duty load:
+                return self.pid.step(self._center, rpm) + (off << DUTY_AMP_SHIFT)  # a hill
+            sp = self._center + off
+            self.setpoint_q4 = sp
             a = self._gen.amp
             a = a + a if a > 0 else -a - a
             d = rpm - self._center
@@ -341,7 +344,8 @@ class App:
         faults = self.fs.faults | self.svc_faults
         if self._stream == p.STREAM_EXT:
             pid = self.pid
-            closed = self.mode == _MODE_SPEED or (self.mode == _MODE_EXCITE and not self._gen_duty)
+            closed = self.mode == _MODE_SPEED or (self.mode == _MODE_EXCITE
+                                                  and self._gen_target != p.TARGET_DUTY)
             n = p.encode_telemetry_ext_into(buf, seq, now_us, self.setpoint_q4, rpm, duty, faults,
                                             pid.p_q27 if closed else 0,
                                             pid.i_q27 if closed else 0,
@@ -408,9 +412,12 @@ class App:
             self.mode = _MODE_RELAY
             return 0
         # step, prbs, chirp: the generator was configured by the main loop
+        target = v[0]
+        if target == p.TARGET_LOAD and not self.speed_held():
+            return p.E_OUT_OF_RANGE  # no speed held to load
         self._gen = self.generator(ftype)
-        self._gen_duty = 1 if v[0] == p.TARGET_DUTY else 0
-        if self._gen_duty:
+        self._gen_target = target
+        if target == p.TARGET_DUTY:
             self._center = self.duty_q27
         else:
             self._center = self.target_q4

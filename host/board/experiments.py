@@ -1,13 +1,14 @@
 """The board-side experiments the commands run: the identification excitations (PRBS, step,
-chirp) and the closed-loop operating point they start from, and the closed-loop setpoint step
-with its figures.
+chirp) and the closed-loop operating point they start from, the closed-loop setpoint step and
+the hill (a load step the board runs at a held speed) with their figures.
 
-Each drives a `host.board.link.Link`; watches (`Until`, `StepWatch`) end a
+Each drives a `host.board.link.Link`; watches (`Until`, `StepWatch`, `HillWatch`) end a
 `host.board.capture.record` when the experiment is done.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from firmware import protocol_host as protocol
@@ -95,8 +96,12 @@ def chirp(amplitude: float, f0_hz: float, f1_hz: float, seconds: float,
 
 
 def _wire(amplitude: float, target: int) -> int:
-    """The amplitude in the command's units: duty x 2**15, or rpm_q4 on the setpoint."""
-    return round(amplitude * (DUTY_Q15 if target == protocol.TARGET_DUTY else RPM_ONE))
+    """The amplitude in the command's units: rpm_q4 on the setpoint, else duty x 2**15."""
+    return round(amplitude * (RPM_ONE if target == protocol.TARGET_SETPOINT else DUTY_Q15))
+
+
+def _q15(duty: float) -> int:
+    return _wire(duty, protocol.TARGET_DUTY)
 
 
 class Operating:
@@ -234,7 +239,19 @@ FIGURES = {
     "itae": ("ITAE = integral t |e| / r dt", "s^2"),
     "iae": ("IAE = integral |e| / r dt", "s"),
     "peak_duty": ("peak duty", "1"),
+    "accel_max_rpm_per_s": ("peak acceleration (over 0.1 s)", "rpm/s"),
 }
+ACCEL_WINDOW_S = 0.1  # the slope of the speed over this: quantisation and noise averaged
+# hill figure -> (label, unit) in the order printed
+HILL_FIGURES = {
+    "hill_iae_rpm_s": ("IAE = integral |rpm - R0| dt", "rpm s"),
+    "hill_max_dev_rpm": ("max deviation", "rpm"),
+    "hill_recovery_s": ("recovery (stays inside the band)", "s"),
+}
+HILL_STEADY_RPM = 0.02  # the mean at R0 before a hill: 0.1 % of a 20 rpm uncontrolled drop
+HILL_OUTLASTS_S = 1.0  # the board's load runs this much longer than the capture: the host's
+# stop, not the load's end, closes the test (and the host's silence ends it at once)
+HILL_MAX_DUTY = 0.5
 
 
 class StepWatch:
@@ -255,6 +272,83 @@ class StepWatch:
         if self.t_step_s is not None and row.t_s - self.t_step_s >= self.seconds:
             return capture.COMPLETED
         return None
+
+
+class HillWatch:
+    """Starts the load after ``PRE_STEP_S`` of the speed held, finds its first control period in
+    the stream (`load_started`) and ends the capture ``seconds`` later."""
+
+    def __init__(self, lnk: linkmod.Link, hill_duty: float, seconds: float):
+        self.lnk, self.hill_duty, self.seconds = lnk, hill_duty, seconds
+        self.sent = False
+        self.t_step_s: float | None = None
+
+    def __call__(self, row) -> str | None:
+        if not self.sent and row.t_s >= PRE_STEP_S:
+            ms = round((self.seconds + HILL_OUTLASTS_S) * 1000)
+            self.lnk.request(protocol.T_STEP, (protocol.TARGET_LOAD, _q15(self.hill_duty), ms))
+            self.sent = True
+            return None
+        if self.sent and self.t_step_s is None and load_started(
+                row.duty, row.p_duty + row.i_duty + row.d_duty, self.hill_duty):
+            self.t_step_s = row.t_s
+        if self.t_step_s is not None and row.t_s - self.t_step_s >= self.seconds:
+            return capture.COMPLETED
+        return None
+
+
+def check_hill(hill_duty: float, from_rpm: float) -> None:
+    """HostError unless ``hill_duty`` is a load the board takes at a held ``from_rpm``."""
+    if not (math.isfinite(hill_duty) and 0 < abs(hill_duty) <= HILL_MAX_DUTY
+            and _q15(hill_duty) != 0):
+        raise HostError(f"--hill {hill_duty:g}: want a duty step, -{HILL_MAX_DUTY:g}.."
+                        f"{HILL_MAX_DUTY:g} and not 0")
+    if from_rpm <= 0:
+        raise HostError("--hill needs a speed to hold against it: give --from-rpm")
+
+
+def load_started(duty, pid_duty, hill_duty: float):
+    """Where the applied duty has left the loop's own output by half the load (arrays too)."""
+    return (duty - pid_duty) * math.copysign(1.0, hill_duty) > 0.5 * abs(hill_duty)
+
+
+def hill_figures(run: RunLog, from_rpm: float, hill_duty: float, rate_hz: int,
+                 dc_gain: float | None = None) -> dict:
+    """The hill's figures from a run log of ``host step --hill`` (`host.tuning.engine.
+    hill_metrics`, the tuner's own): from the load's first control period on, resampled on the
+    control period; ``dc_gain`` (rpm/duty) sets the recovery band, else R0 over the mean duty
+    before the load."""
+    import numpy as np
+
+    from host.tuning import engine  # only once there is something to measure
+
+    cols = run.columns
+    if "p_duty" not in cols:
+        raise HostError("the log has no P, I, D columns: the load's start cannot be found")
+    pid = cols["p_duty"] + cols["i_duty"] + cols["d_duty"]
+    at = np.nonzero(load_started(run.duty, pid, hill_duty))[0]
+    if at.size == 0:
+        raise HostError(f"the log never shows the load of {hill_duty:g} duty: no hill to "
+                        "measure")
+    k0 = int(at[0])
+    if dc_gain is None:
+        before = run.duty[:k0]
+        if before.size == 0 or not before.mean() > 0:
+            raise HostError("the log shows no duty holding the speed before the load")
+        dc_gain = from_rpm / float(before.mean())
+    t = run.t_s[k0:] - run.t_s[k0]
+    dt = 1.0 / rate_hz
+    grid = np.arange(0.0, t[-1] + dt / 2, dt)
+    if grid.size < 2:
+        raise HostError("the log ends at the load: nothing to measure")
+    speed = np.interp(grid, t, run.rpm[k0:])
+    band = engine.hill_band_rpm(dc_gain, hill_duty)
+    m = engine.hill_metrics(speed, from_rpm, band, dt)
+    return {"hill_duty": hill_duty, "from_rpm": from_rpm, "horizon_s": round(float(grid[-1]), 6),
+            "samples": int(grid.size), "recovery_band_rpm": band,
+            "lost_frames": int(run.lost_before[k0:].sum()) if "lost_before" in cols else 0,
+            "hill_iae_rpm_s": float(m.iae_rpm_s[0]), "hill_max_dev_rpm": float(m.max_dev_rpm[0]),
+            "hill_recovery_s": float(m.recovery_s[0])}
 
 
 def step_figures(run: RunLog, rpm: float, rate_hz: int, from_rpm: float = 0.0) -> dict:
@@ -285,6 +379,9 @@ def step_figures(run: RunLog, rpm: float, rate_hz: int, from_rpm: float = 0.0) -
                               config=loopconfig.LoopConfig(rate_hz=rate_hz))
     figures = metrics.step_metrics(loop, rpm, from_rpm).row(0)
     figures["steady_state_error_rpm"] = figures["steady_state_error"] * (rpm - from_rpm)
+    n = max(1, round(ACCEL_WINDOW_S * rate_hz))  # a current-limited start shows its limit here
+    figures["accel_max_rpm_per_s"] = (float(np.max(np.abs(speed[n:] - speed[:-n]))) * rate_hz
+                                      / n if speed.size > n else 0.0)
     return {"setpoint_rpm": rpm, "from_rpm": from_rpm, "horizon_s": round(float(grid[-1]), 6),
             "start_rpm": float(run.rpm[at[0]]), "samples": int(grid.size),
             "lost_frames": int(run.lost_before[at[0]:].sum()) if "lost_before" in run.columns

@@ -36,15 +36,16 @@ def loop(a, b, c, sp_q4, coef, cfg, rpm_out, meas_out, duty_out, table, x, pendi
     n = len(coef) // COEFS
     for j in range(n):
         run_candidate(j, n, a, b, c, sp_q4, coef, cfg, rpm_out, meas_out, duty_out, table, x,
-                      pending, rt[0], rt[1], rt[2], load)
+                      pending, rt[0], rt[1], rt[2], load, rt[3], rt[4])
 
 
 @jit.kernel
 def run_candidate(j, n, a, b, c, sp_q4, coef, cfg, rpm_out, meas_out, duty_out, table, x,
-                  pending, step_rpm, dt_s, from_rpm, load):
+                  pending, step_rpm, dt_s, from_rpm, load, inv_gain, headroom):
     """Candidate ``j`` from its start (rest, or steady at ``from_rpm``): plant, quantised and
-    delayed measurement, `pid_step`, `output`, the load added before the plant; figures of
-    the step to ``step_rpm``."""
+    delayed measurement, `pid_step`, `output`, the load added before the plant, the power
+    stage's current limit (``headroom`` over ``rpm * inv_gain``); figures of the step to
+    ``step_rpm``."""
     steps, delay, lo, hi, n_sp, duty_slew = cfg[0], cfg[1], cfg[2], cfg[3], cfg[6], cfg[7]
     order = len(b)
     xo = 2 * j * order  # this candidate's plant state, then its scratch copy
@@ -83,7 +84,9 @@ def run_candidate(j, n, a, b, c, sp_q4, coef, cfg, rpm_out, meas_out, duty_out, 
         if measure:
             acc = track(acc, k, k * dt_s, (taken_q4 / RPM_ONE - from_rpm) / step_size, duty,
                          lo, hi)
-        plant_step(a, b, x, xo, order, duty * _DUTY_LSB + load[k])
+        u = duty * _DUTY_LSB + load[k]
+        top = rpm * inv_gain + headroom
+        plant_step(a, b, x, xo, order, top if u > top else u)
     if measure:
         track_finish(acc, dt_s, table, j * METRICS)
 
@@ -104,7 +107,7 @@ def lockstep(a, b, c, sp_q4, coef, cfg, rpm_out, meas_out, duty_out, table, x, p
     order = len(b)
     steps, delay, lo, hi, pole, slew = cfg[0], cfg[1], cfg[2], cfg[3], cfg[4], cfg[5]
     n_sp, duty_slew, start_q4, start_q27 = cfg[6], cfg[7], cfg[8], cfg[9]
-    step_rpm, dt_s, from_rpm = rt[0], rt[1], rt[2]
+    step_rpm, dt_s, from_rpm, inv_gain, headroom = rt[0], rt[1], rt[2], rt[3], rt[4]
     measure = step_rpm != from_rpm
     step_size = step_rpm - from_rpm if measure else 1.0
     record = len(duty_out) > 0
@@ -157,7 +160,9 @@ def lockstep(a, b, c, sp_q4, coef, cfg, rpm_out, meas_out, duty_out, table, x, p
                  kc[7, j]), pole, slew, lo, hi, sp_q12[j], prev_q4[j], d_q27[j], i_q27[j],
                 setpoint[j], taken[slot, j])
             duty[j] = output(request, duty[j], hi, duty_slew)
-            u[j] = duty[j] * _DUTY_LSB + load_k
+            top = rpm[j] * inv_gain + headroom  # the power stage's current limit
+            u_j = duty[j] * _DUTY_LSB + load_k
+            u[j] = top if u_j > top else u_j
         if measure:
             t_s = k * dt_s
             for j in range(n):
