@@ -19,6 +19,7 @@ from host.errors import HostError
 from host.files.runlog import RunLog
 
 DUTY_Q15 = 1 << 15
+DUTY_MAX = 0.95  # the firmware's output limit (firmware.config Config.duty_max_pct)
 OPERATING_TOLERANCE_DUTY = 0.02
 OPERATING_ITERATIONS = 4
 SEARCH_WINDOW_S = 1.0  # each trial point of the search holds still this long (at most)
@@ -55,7 +56,7 @@ class Excitation:
 
 
 def prbs(amplitude: float, order: int | None, seed: int, bit_ms: float, seconds: float,
-         rate_hz: int) -> Excitation:
+         rate_hz: int, target: int = protocol.TARGET_DUTY) -> Excitation:
     bit_steps = round(bit_ms * rate_hz / 1000)
     if not 1 <= bit_steps <= 1000:
         raise HostError(f"--bit-ms {bit_ms:g} is {bit_steps} control steps at {rate_hz} Hz "
@@ -70,32 +71,37 @@ def prbs(amplitude: float, order: int | None, seed: int, bit_ms: float, seconds:
     if not 1 <= seed < (1 << order):
         raise HostError(f"--seed {seed} must be 1..{(1 << order) - 1} for order {order}")
     period_s = ((1 << order) - 1) * bit_s
-    values = (protocol.TARGET_DUTY, _q15(amplitude), order, seed, bit_steps)
+    values = (target, _wire(amplitude, target), order, seed, bit_steps)
     return Excitation("prbs", protocol.T_PRBS, values, min(seconds, period_s),
                       {"prbs_order": order, "prbs_seed": seed, "prbs_bit_steps": bit_steps,
                        "prbs_bit_s": bit_s, "prbs_period_s": period_s})
 
 
-def step(amplitude: float, seconds: float) -> Excitation:
+def step(amplitude: float, seconds: float, target: int = protocol.TARGET_DUTY) -> Excitation:
     ms = round(seconds * 1000)
-    return Excitation("step", protocol.T_STEP, (protocol.TARGET_DUTY, _q15(amplitude), ms),
+    return Excitation("step", protocol.T_STEP, (target, _wire(amplitude, target), ms),
                       ms / 1000, {})
 
 
 def chirp(amplitude: float, f0_hz: float, f1_hz: float, seconds: float,
-          rate_hz: int) -> Excitation:
+          rate_hz: int, target: int = protocol.TARGET_DUTY) -> Excitation:
     for name, f in (("--f0", f0_hz), ("--f1", f1_hz)):
         if not 0.001 <= f < rate_hz / 2:
             raise HostError(f"{name} {f:g} Hz must be 0.001 Hz .. below half the "
                             f"{rate_hz} Hz control rate")
     ms = round(seconds * 1000)
-    values = (protocol.TARGET_DUTY, _q15(amplitude), round(f0_hz * 1000), round(f1_hz * 1000), ms)
+    values = (target, _wire(amplitude, target), round(f0_hz * 1000), round(f1_hz * 1000), ms)
     return Excitation("chirp", protocol.T_CHIRP, values, ms / 1000,
                       {"chirp_f0_hz": f0_hz, "chirp_f1_hz": f1_hz})
 
 
+def _wire(amplitude: float, target: int) -> int:
+    """The amplitude in the command's units: rpm_q4 on the setpoint, else duty x 2**15."""
+    return round(amplitude * (RPM_ONE if target == protocol.TARGET_SETPOINT else DUTY_Q15))
+
+
 def _q15(duty: float) -> int:
-    return round(duty * DUTY_Q15)
+    return _wire(duty, protocol.TARGET_DUTY)
 
 
 class Operating:
@@ -157,6 +163,36 @@ class Operating:
         return min(points, key=lambda pt: abs(pt[2] - duty))
 
 
+def check_room(ex: Excitation, duty: float, amplitude: float) -> None:
+    """HostError unless a duty excitation of ``amplitude`` around ``duty`` stays in 0..DUTY_MAX
+    (the board refuses one that would clip)."""
+    low = duty if ex.kind == "step" else duty - amplitude
+    if low < 0 or duty + amplitude > DUTY_MAX:
+        raise HostError(f"{ex.kind} of +-{amplitude:g} duty around {duty:.3f} would leave "
+                        f"0..{DUTY_MAX:g}: lower --amplitude or move the operating point")
+
+
+def run_open_loop(lnk: linkmod.Link, info: linkmod.BoardInfo, ex: Excitation, amplitude: float,
+                  setpoint_rpm: float | None, duty: float, settle_s: float,
+                  settle_timeout_s: float, output: str) -> tuple[dict, int, float]:
+    """Find and hold the operating point, steady, then record ``ex`` on the duty into
+    ``output``: (capture summary, interruption exit status, the duty held).  The caller puts
+    the motor back to rest (`host.board.settle.finish`) whatever happens."""
+    point = Operating(lnk, info, settle_s, settle_timeout_s)
+    found = point.hold(setpoint_rpm) if setpoint_rpm else point.find(duty)
+    check_room(ex, found[2], amplitude)
+    sp, rpm, held = point.steady(found, amplitude)
+    check_room(ex, held, amplitude)
+    meta = {"test": "excite", "excitation": ex.kind, "target": "duty",
+            "amplitude_duty": amplitude, "offset_duty": round(held, 6),
+            "operating_setpoint_rpm": sp, "operating_rpm": round(rpm, 4),
+            "duration_s": ex.duration_s, **ex.meta}
+    until = Until(lnk, ex, 1 / info.rate_hz)
+    summary, code = capture.record(lnk, info, output, None, extra_meta=meta,
+                                   on_start=until.start, watch=until, expected_s=ex.duration_s)
+    return summary, code, held
+
+
 class Until:
     """Watch: the capture ends ``seconds`` of board time after the excitation's ACK.
 
@@ -184,12 +220,13 @@ class Until:
 
 
 def excitation(kind: str, amplitude: float, order: int | None, seed: int, bit_ms: float,
-               f0: float, f1: float, seconds: float, rate_hz: int) -> Excitation:
+               f0: float, f1: float, seconds: float, rate_hz: int,
+               target: int = protocol.TARGET_DUTY) -> Excitation:
     if kind == "prbs":
-        return prbs(amplitude, order, seed, bit_ms, seconds, rate_hz)
+        return prbs(amplitude, order, seed, bit_ms, seconds, rate_hz, target)
     if kind == "step":
-        return step(amplitude, seconds)
-    return chirp(amplitude, f0, f1, seconds, rate_hz)
+        return step(amplitude, seconds, target)
+    return chirp(amplitude, f0, f1, seconds, rate_hz, target)
 
 
 # figure -> (label, unit) in the order printed

@@ -31,18 +31,11 @@ import json
 
 import click
 
+from firmware import protocol_host as protocol
 from host.board import capture, experiments, settle
 from host.board import link as linkmod
-from host.errors import HostError
 
-DUTY_MAX = 0.95  # the firmware's output limit (firmware.config Config.duty_max_pct)
-
-
-def _check_room(ex: experiments.Excitation, duty: float, amplitude: float) -> None:
-    low = duty if ex.kind == "step" else duty - amplitude
-    if low < 0 or duty + amplitude > DUTY_MAX:
-        raise HostError(f"{ex.kind} of +-{amplitude:g} duty around {duty:.3f} would leave "
-                        f"0..{DUTY_MAX:g}: lower --amplitude or move the operating point")
+DUTY_MAX = experiments.DUTY_MAX
 
 
 @click.command(name="excite")
@@ -52,6 +45,11 @@ def _check_room(ex: experiments.Excitation, duty: float, amplitude: float) -> No
 @click.option("--chirp", "kind", flag_value="chirp", help="A linear sine sweep f0 -> f1.")
 @click.option("--amplitude", type=click.FloatRange(0, 0.5, min_open=True), default=0.15,
               show_default=True, help="Duty amplitude (fraction of full duty).")
+@click.option("--closed-loop", is_flag=True,
+              help="Excite the setpoint around a held speed with the board's loop closed "
+                   "(on the road), instead of the duty.")
+@click.option("--amplitude-rpm", type=click.FloatRange(0, 200, min_open=True), default=20.0,
+              show_default=True, help="Setpoint amplitude with --closed-loop (rpm).")
 @click.option("--duty", "--offset", "duty", type=click.FloatRange(0.02, DUTY_MAX), default=0.40,
               show_default=True, help="Operating duty to excite around.")
 @click.option("--setpoint-rpm", type=click.FloatRange(*experiments.RPM_LIMITS), default=None,
@@ -73,33 +71,51 @@ def _check_room(ex: experiments.Excitation, duty: float, amplitude: float) -> No
 @click.option("-o", "--output", default="run.csv", show_default=True, help="Run log to write.")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON on stdout.")
 @click.option("--baud", default=115200, show_default=True, help="Line rate (ignored by USB CDC).")
-def command(port: str, kind: str, amplitude: float, duty: float, setpoint_rpm: float | None,
-            order: int | None, seed: int, bit_ms: float, f0: float, f1: float, seconds: float,
-            settle_s: float, settle_timeout_s: float, output: str, as_json: bool,
-            baud: int) -> None:
-    """Excite the motor on PORT open loop (duty) and record the run for `host identify`."""
+def command(port: str, kind: str, amplitude: float, closed_loop: bool, amplitude_rpm: float,
+            duty: float, setpoint_rpm: float | None, order: int | None, seed: int, bit_ms: float,
+            f0: float, f1: float, seconds: float, settle_s: float, settle_timeout_s: float,
+            output: str, as_json: bool, baud: int) -> None:
+    """Excite the motor on PORT (the duty, open loop; with --closed-loop the setpoint, the
+    board's loop closed) and record the run for `host identify`."""
+    if closed_loop:
+        return _closed_loop(port, baud, kind, amplitude_rpm, duty, setpoint_rpm, order, seed,
+                            bit_ms, f0, f1, seconds, settle_s, settle_timeout_s, output, as_json)
     with linkmod.Link(port, baud) as lnk:
         info = linkmod.hello(lnk)
         ex = experiments.excitation(kind, amplitude, order, seed, bit_ms, f0, f1, seconds,
                                     info.rate_hz)
         failed = True
         try:
-            point = experiments.Operating(lnk, info, settle_s, settle_timeout_s)
-            found = point.hold(setpoint_rpm) if setpoint_rpm else point.find(duty)
-            _check_room(ex, found[2], amplitude)
-            sp, rpm, held = point.steady(found, amplitude)
-            _check_room(ex, held, amplitude)
-            meta = {"test": "excite", "excitation": ex.kind, "target": "duty",
-                    "amplitude_duty": amplitude, "offset_duty": round(held, 6),
-                    "operating_setpoint_rpm": sp, "operating_rpm": round(rpm, 4),
-                    "duration_s": ex.duration_s, **ex.meta}
-            until = experiments.Until(lnk, ex, 1 / info.rate_hz)
-            summary, code = capture.record(lnk, info, output, None, extra_meta=meta,
-                                           on_start=until.start, watch=until,
-                                           expected_s=ex.duration_s)
+            summary, code, held = experiments.run_open_loop(
+                lnk, info, ex, amplitude, setpoint_rpm, duty, settle_s, settle_timeout_s, output)
             failed = False
         finally:
             settle.finish(lnk, stop_test=True, failed=failed)
+    _report(summary, code, ex, held, as_json)
+
+
+def _closed_loop(port: str, baud: int, kind: str, amplitude_rpm: float, duty: float,
+                 setpoint_rpm: float | None, order: int | None, seed: int, bit_ms: float,
+                 f0: float, f1: float, seconds: float, settle_s: float, settle_timeout_s: float,
+                 output: str, as_json: bool) -> None:
+    from host.board import setpoint_excite
+
+    with linkmod.Link(port, baud) as lnk:
+        info = linkmod.hello(lnk)
+        ex = experiments.excitation(kind, amplitude_rpm, order, seed, bit_ms, f0, f1, seconds,
+                                    info.rate_hz, protocol.TARGET_SETPOINT)
+        failed = True
+        try:
+            summary, code, held = setpoint_excite.run(lnk, info, ex, amplitude_rpm, setpoint_rpm,
+                                                      duty, settle_s, settle_timeout_s, output)
+            failed = False
+        finally:
+            settle.finish(lnk, stop_test=True, failed=failed)
+    _report(summary, code, ex, held, as_json)
+
+
+def _report(summary: dict, code: int, ex: experiments.Excitation, held: float,
+            as_json: bool) -> None:
     summary.update(excitation=ex.kind, planned_s=round(ex.duration_s, 3),
                    offset_duty=round(held, 6))
     click.echo(json.dumps(summary) if as_json else capture.describe(summary),
