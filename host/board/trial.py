@@ -10,6 +10,7 @@ setpoint, measures the step and keeps the gains only if it matches the predictio
 from __future__ import annotations
 
 import math
+from typing import TYPE_CHECKING
 
 from firmware import protocol_host as p
 from firmware.fixedpoint import GAIN_Q, RPM_ONE
@@ -33,7 +34,9 @@ from host.board import link as linkmod
 from host.errors import HostError
 from host.files import gainsfile
 from host.files.runlog import read_run
-from host.tuning import plant
+
+if TYPE_CHECKING:
+    from host.tuning import plant
 
 REASONS = {
     R_TIMEOUT: "the window ended without a keep", R_OSCILLATION: "a limit cycle",

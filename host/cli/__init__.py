@@ -7,9 +7,12 @@ command runs, so ``host --help`` and ``host capture`` start fast.
 
 from __future__ import annotations
 
+import ast
 import importlib
+import importlib.util
 import signal
 import sys
+from pathlib import Path
 
 import click
 
@@ -39,16 +42,30 @@ COMMANDS = {
     "serve": "host.cli.serve",
     "dashboard": "host.cli.dashboard",
 }
+_LISTING = "host.listing"  # ctx.meta key: format_commands is asking for the help texts
 
 
 class LazyGroup(click.Group):
     def list_commands(self, ctx: click.Context) -> list[str]:
         return sorted(COMMANDS)
 
+    def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
+        """The command list of ``host --help``, each command's help read from its module's
+        source: listing the commands imports none of them (nor numpy, numba, ...)."""
+        ctx.meta[_LISTING] = True
+        try:
+            super().format_commands(ctx, formatter)
+        finally:
+            del ctx.meta[_LISTING]
+
     def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
         module_name = COMMANDS.get(name)
         if module_name is None:
             return None
+        if ctx.meta.get(_LISTING):
+            doc = _command_doc(module_name)
+            if doc is not None:
+                return click.Command(name, help=doc)
         try:
             module = importlib.import_module(module_name)
         except ModuleNotFoundError as exc:
@@ -56,6 +73,19 @@ class LazyGroup(click.Group):
                 raise
             return _not_built(name)
         return module.command
+
+
+def _command_doc(module_name: str) -> str | None:
+    """The docstring of ``command`` in the module's source (click's help for it), or None if
+    the module or the function is not there."""
+    spec = importlib.util.find_spec(module_name)
+    if spec is None or spec.origin is None:
+        return None
+    tree = ast.parse(Path(spec.origin).read_text(encoding="utf-8"))
+    for node in tree.body:
+        if isinstance(node, ast.FunctionDef) and node.name == "command":
+            return ast.get_docstring(node, clean=False)
+    return None
 
 
 def _not_built(name: str) -> click.Command:

@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import json
 import math
+from typing import TYPE_CHECKING
 
 import click
 
@@ -45,7 +46,9 @@ from host.board import link as linkmod
 from host.errors import HostError
 from host.files import gainsfile
 from host.files.readfile import sha256_hex
-from host.tuning import zn
+
+if TYPE_CHECKING:
+    from host.tuning import zn
 
 DUTY_MAX = 0.95  # the firmware's output limit
 STATIONARY_DRIFT = 0.10  # the kept cycles' halves agree within this (periods and amplitudes)
@@ -201,6 +204,8 @@ def _steady(lnk, info, rpm: float, settle_s: float, timeout_s: float) -> settle.
 
 def _print(ult: zn.Ultimate, a_rpm: float, d: float, eps: float, cycles: int,
            board: dict) -> None:
+    from host.tuning import zn
+
     click.echo(f"relay d = {d:g} duty, hysteresis {eps:g} rpm: the loop's point at "
                f"{-180 + hysteresis_phase_deg(a_rpm, eps):.1f} deg, not -180")
     click.echo(f"host : a = {a_rpm:.4g} rpm, Ku = 4 d / (pi sqrt(a^2 - eps^2)) = {ult.ku:.6g} "
@@ -245,6 +250,8 @@ def command(port: str, amplitude: float, hysteresis_rpm: float | None, setpoint_
             settle_s: float, settle_timeout_s: float, csv_path: str, output: str | None,
             as_json: bool, baud: int) -> None:
     """Relay-test the speed loop on PORT: Ku, Pu and the Ziegler–Nichols gains."""
+    from host.tuning import zn  # numpy, numba: not for --help
+
     low = None
     with linkmod.Link(port, baud) as lnk:
         info = linkmod.hello(lnk)

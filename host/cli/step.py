@@ -15,7 +15,6 @@ import json
 import math
 
 import click
-import numpy as np
 
 from firmware.fixedpoint import RPM_MAX_Q4, RPM_ONE
 from host import faults, plots
@@ -112,6 +111,8 @@ def command(port: str, rpm: float, from_rpm: float, seconds: float, settle_s: fl
     if code:
         raise click.exceptions.Exit(code)
     capture.ended_early(summary, (capture.COMPLETED,))
+    import numpy as np  # only once there is a log to read
+
     run = read_run(output)
     cut = faults.blocking(int(np.bitwise_or.reduce(run.columns["faults"].astype(np.int64))))
     if cut:  # the board cut the duty during the step: the figures would measure the cut

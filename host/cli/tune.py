@@ -23,7 +23,7 @@ from firmware.app import Config as FirmwareConfig
 from firmware.fixedpoint import DUTY_ONE, gain_to_q23
 from host.errors import HostError
 from host.files import gainsfile
-from host.tuning import choice, engine, firefly, limits, loopconfig, plant, zn
+from host.tuning import choice, engine, firefly, limits, loopconfig, objectives, plant, zn
 
 
 def load_model(path: str) -> plant.Model:
@@ -95,7 +95,7 @@ def _parse_relay(text: str | None) -> zn.Ultimate | None:
 @click.argument("model_path", metavar="MODEL.json")
 @click.option("--method", type=click.Choice(("zn", "rules", "firefly", "all")), default="all",
               show_default=True, help="zn: Ziegler–Nichols; rules: SIMC and AMIGO.")
-@click.option("--objective", type=click.Choice(tuple(engine.OBJECTIVES)), default="ride",
+@click.option("--objective", type=click.Choice(tuple(objectives.OBJECTIVES)), default="ride",
               show_default=True, help="ride: step, hill and duty noise at the operating "
                                       "point (docs/tuning.md); the others: one step.")
 @click.option("--setpoint", "setpoint_rpm", type=float, default=None,
@@ -254,7 +254,7 @@ def _gains_doc(problem, results, best, sha, ff_runs: FireflyRuns | None, widened
     q = [gain_to_q23(g) for g in results[best].gains[0]]
     objective = {"name": problem.objective, "horizon_s": problem.horizon_s,
                  "setpoint_rpm": problem.setpoint_rpm, "from_rpm": problem.from_rpm,
-                 "units": engine.OBJECTIVES[problem.objective],
+                 "units": objectives.OBJECTIVES[problem.objective],
                  "max_ms": problem.limits.max_ms,
                  "min_gain_margin_db": problem.limits.min_gain_margin_db,
                  "min_phase_margin_deg": problem.limits.min_phase_margin_deg,
@@ -311,7 +311,7 @@ def _print_report(problem, results, best, model, ff_runs: FireflyRuns | None, wi
     else:
         click.echo("continuous model: infinite gain margin, no Ziegler–Nichols ultimate gain")
     click.echo(f"{ult.source}: Ku {ult.ku:.4g} duty/rpm, Pu {ult.pu_s:.4g} s")
-    click.echo(f"objective: {problem.objective} = {engine.OBJECTIVES[problem.objective]},"
+    click.echo(f"objective: {problem.objective} = {objectives.OBJECTIVES[problem.objective]},"
                f" step {_step_text(problem)}, 0..{problem.horizon_s:g} s")
     ride = problem.ride
     click.echo(f"hill: duty {ride.hill_duty:+g} at the plant input from steady "

@@ -23,29 +23,31 @@ import os
 import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-
-import numpy as np
+from typing import TYPE_CHECKING
 
 from firmware.fixedpoint import RATE_MAX_HZ, RATE_MIN_HZ, RPM_ONE
 from host.errors import HostError
 from host.files.atomic import refuse_special, write_error
 from host.files.readfile import MiB, read_bytes
 
+if TYPE_CHECKING:
+    import numpy as np
+
 MAGIC = "# ebike-tune run log"
 FORMAT_VERSION = 1
 
-# column -> (format, numpy dtype); the order is the file's column order
+# column -> (format, numpy dtype name); the order is the file's column order
 COLUMN_FORMATS = {
-    "t_s": ("{:.6f}", np.float64),
-    "seq": ("{:d}", np.int64),
-    "setpoint_rpm": ("{:.4f}", np.float64),
-    "rpm": ("{:.4f}", np.float64),
-    "duty": ("{:.6f}", np.float64),
-    "p_duty": ("{:.6f}", np.float64),
-    "i_duty": ("{:.6f}", np.float64),
-    "d_duty": ("{:.6f}", np.float64),
-    "faults": ("{:d}", np.int64),
-    "lost_before": ("{:d}", np.int64),
+    "t_s": ("{:.6f}", "float64"),
+    "seq": ("{:d}", "int64"),
+    "setpoint_rpm": ("{:.4f}", "float64"),
+    "rpm": ("{:.4f}", "float64"),
+    "duty": ("{:.6f}", "float64"),
+    "p_duty": ("{:.6f}", "float64"),
+    "i_duty": ("{:.6f}", "float64"),
+    "d_duty": ("{:.6f}", "float64"),
+    "faults": ("{:d}", "int64"),
+    "lost_before": ("{:d}", "int64"),
 }
 # column -> (lowest, highest) value a reader accepts: what the wire can carry (the int16
 # rpm_q4 and p/i/d_duty_q12 fields of firmware.protocol's telemetry, its 16 fault bits), a
@@ -265,10 +267,12 @@ def _split_row(path: object, number: int, line: str, n_columns: int, last: bool)
 
 def _to_arrays(path: object, header: list[str], rows: list[list[str]],
                row_lines: list[int]) -> dict[str, np.ndarray]:
+    import numpy as np  # here only: `host capture` writes logs without it
+
     columns = {}
     for index, name in enumerate(header):
         dtype = COLUMN_FORMATS[name][1]
-        convert = int if dtype is np.int64 else float
+        convert = int if dtype == "int64" else float
         values = []
         for number, row in zip(row_lines, rows, strict=True):
             values.append(_number(path, name, row[index], number, convert))

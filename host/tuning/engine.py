@@ -125,10 +125,6 @@ class Problem:
         return operating.operating_point(self.plant, self.config, self.from_rpm)
 
 
-OBJECTIVES = {"ride": "step itae + hill weight x hill iae / (K |hill|) + noise weight x duty "
-                      "noise std (s^2)", **metrics.OBJECTIVES}
-
-
 @dataclass(frozen=True)
 class HillMetrics:
     """The hill's figures per candidate (arrays (N,)): the speed as measured (rpm_q4) against

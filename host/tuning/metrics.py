@@ -9,13 +9,7 @@ import numpy as np
 
 from host.tuning import kernels
 from host.tuning.loopconfig import LoopConfig
-
-OBJECTIVES = {
-    "itae": "integral of t |e| dt / r (s^2)",
-    "iae": "integral of |e| dt / r (s)",
-    "ise": "integral of (e / r)^2 dt (s)",
-    "itse": "integral of t (e / r)^2 dt (s^2)",
-}
+from host.tuning.objectives import STEP as OBJECTIVES
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,91 @@
+"""How fast a command starts: the cold wall time of `host --help`, `host status` against the
+emulator and `host tune --method zn` on a model, each a fresh process, beside Python's own start
+(`python -c pass`) measured in the same run.
+
+Runs are interleaved (pass, help, status, tune, pass, ...) so that a shared machine's load falls
+on every command alike; each figure is the median of ``RUNS``.  numba's cache is warm (one tune
+runs first): the start a user sees from the second run on.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+RUNS = 7
+
+
+def _wall_s(args: list[str]) -> float:
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, *args], cwd=ROOT, stdout=subprocess.DEVNULL,
+                          stderr=subprocess.PIPE, text=True)
+    elapsed = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(args)} failed: {proc.stderr.strip()}")
+    return elapsed
+
+
+def _model(folder: pathlib.Path) -> str:
+    """The paper's plant, in rpm (x300), with its operating point: a model `host tune` takes."""
+    from host.files import modelfile
+    from host.identify import PAPER_DEN, PAPER_NUM
+
+    path = folder / "model.json"
+    modelfile.write_model(path, modelfile.Model(
+        num=tuple(300 * PAPER_NUM), den=tuple(PAPER_DEN), sample_rate_hz=200.0,
+        operating_point_duty=0.5, operating_point_rpm=0.91 * 300, fit_estimation_percent=99.0,
+        fit_validation_percent=98.9, source={"file": "bench"}))
+    return str(path)
+
+
+def run() -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        model = _model(pathlib.Path(tmp))
+        gains = str(pathlib.Path(tmp) / "gains.json")
+        sim = subprocess.Popen([sys.executable, "-m", "host", "sim", "--fresh"], cwd=ROOT,
+                               stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+        try:
+            port = sim.stdout.readline().strip() if sim.stdout else ""
+            if not port.startswith("/dev/"):
+                raise RuntimeError("host sim printed no port")
+            commands = {
+                "python_pass": ["-c", "pass"],
+                "help": ["-m", "host", "--help"],
+                "status": ["-m", "host", "status", port],
+                "tune_zn": ["-m", "host", "tune", model, "--method", "zn", "-o", gains],
+            }
+            _wall_s(commands["tune_zn"])  # numba's cache and the .pyc files, once
+            times: dict[str, list[float]] = {name: [] for name in commands}
+            for _ in range(RUNS):
+                for name, args in commands.items():
+                    times[name].append(_wall_s(args))
+        finally:
+            sim.send_signal(signal.SIGINT)
+            try:
+                sim.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                sim.kill()
+                sim.wait()
+    median = {name: statistics.median(t) for name, t in times.items()}
+    base = median["python_pass"]
+    return {
+        "runs": RUNS,
+        "python_pass_s": round(base, 3),
+        "help_s": round(median["help"], 3),
+        "help_above_python_s": round(median["help"] - base, 3),
+        "status_s": round(median["status"], 3),
+        "status_above_python_s": round(median["status"] - base, 3),
+        "tune_zn_s": round(median["tune_zn"], 3),
+        "load_average_1min": round(os.getloadavg()[0], 2),
+    }
+
+
+if __name__ == "__main__":
+    print(run())
