@@ -25,14 +25,32 @@ ROOT = Path(__file__).resolve().parent.parent
 FIRMWARE = ROOT / "firmware"
 BOARDS = {"rp2": ["rp2*.py", "serial_port.py", "power_stage.py", "sil*.py"],
           "esp32": ["esp32*.py", "serial_port.py", "power_stage.py", "sil*.py"]}
+# the boards each port's run checks against firmware/boards/contract.py's Board protocol
+CONTRACT = {"rp2": ("rp2", "sil"), "esp32": ("esp32", "sil")}
 DIAGNOSTIC = re.compile(r"^(?P<path>[^:]+):(?P<line>\d+): (?P<kind>error|note|warning): ")
 CONST_FALLBACK = "All conditional function variants must have identical signatures"
 
 
 def files_for(port: str) -> list[Path]:
-    core = sorted(FIRMWARE.glob("*.py")) + [FIRMWARE / "boards" / "__init__.py"]
+    core = sorted(FIRMWARE.glob("*.py")) + [FIRMWARE / "boards" / "__init__.py",
+                                             FIRMWARE / "boards" / "contract.py"]
     boards = sorted({p for pattern in BOARDS[port] for p in (FIRMWARE / "boards").glob(pattern)})
     return core + boards
+
+
+def contract_check(port: str) -> Path:
+    """A module for mypy alone (written under .mypy_cache) that passes each of the port's
+    boards where a `firmware.boards.contract.Board` is wanted: a board missing a method or
+    ``fs_root``, or one of the wrong type, is an error there."""
+    lines = ["from firmware.boards.contract import Board", ""]
+    for board in CONTRACT[port]:
+        lines += [f"from firmware.boards.{board} import Board as {board.capitalize()}Board", "",
+                  "", f"def {board}_is_a_board(board: {board.capitalize()}Board) -> Board:",
+                  "    return board", ""]
+    path = ROOT / ".mypy_cache" / f"board_contract_{port}.py"
+    path.parent.mkdir(exist_ok=True)
+    path.write_text("\n".join(lines))
+    return path
 
 
 def _is_const_fallback(path: str, line: int, message: str) -> bool:
@@ -43,7 +61,8 @@ def _is_const_fallback(path: str, line: int, message: str) -> bool:
 
 
 def ours(output: str) -> list[str]:
-    """The diagnostics about our files, without the named false positives."""
+    """The diagnostics about our files (the firmware and the board contract's check), without
+    the named false positives."""
     kept: list[str] = []
     dropping = False
     for text in output.splitlines():
@@ -52,7 +71,8 @@ def ours(output: str) -> list[str]:
             continue
         path, line = m["path"], int(m["line"])
         if m["kind"] != "note":
-            dropping = not path.startswith("firmware/") or _is_const_fallback(path, line, text)
+            mine = path.startswith("firmware/") or "board_contract_" in path
+            dropping = not mine or _is_const_fallback(path, line, text)
         if not dropping:  # a note belongs to the error before it
             kept.append(text)
     return kept
@@ -64,7 +84,8 @@ def check(port: str) -> list[str]:
         return [f"typecheck: {stubs.relative_to(ROOT)} is missing: `make lint` installs it"]
     cmd = [sys.executable, "-m", "mypy", "--no-site-packages", "--no-error-summary",
            "--custom-typeshed-dir", str(stubs), "--cache-dir", str(ROOT / ".mypy_cache" / port),
-           *(str(p.relative_to(ROOT)) for p in files_for(port))]
+           *(str(p.relative_to(ROOT)) for p in files_for(port)),
+           str(contract_check(port).relative_to(ROOT))]
     env = dict(os.environ, MYPYPATH=str(stubs))
     done = subprocess.run(cmd, cwd=ROOT, env=env, capture_output=True, text=True)
     if done.returncode not in (0, 1):  # 2: mypy itself failed (bad config, crash)
