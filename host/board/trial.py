@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 
 from firmware import protocol_host as p
 from firmware.fixedpoint import GAIN_Q, RPM_ONE
-from firmware.trial import (
+from firmware.protocol_host import (
     R_CHATTER,
     R_EXCURSION,
     R_FAULT,

@@ -16,7 +16,8 @@ import math
 
 import click
 
-from firmware.fixedpoint import RPM_ONE, q23_to_gain
+from firmware.fixedpoint import RPM_ONE
+from firmware.fixedpoint_host import q23_to_gain
 from host.board import link as linkmod
 from host.board import motion, settle, trial
 from host.errors import HostError

@@ -9,21 +9,16 @@ import struct
 
 from fakeboard import Rig, read_file, rmdir_all, tmpdir, write_file
 from firmware import protocol_host as p
-from firmware.app import (
+from firmware.app import App
+from firmware.config import Config, duty_limits_q27
+from firmware.fixedpoint import DUTY_ONE, RPM_ONE
+from firmware.fixedpoint_host import gain_to_q23
+from firmware.protocol_host import (
     MODE_ESTOP,
     MODE_EXCITE,
     MODE_IDLE,
     MODE_RELAY,
     MODE_SPEED,
-    App,
-    Config,
-    duty_limits_q27,
-)
-from firmware.excite import RELAY_DONE, relay_ultimate
-from firmware.fixedpoint import DUTY_ONE, RPM_ONE, gain_to_q23
-from firmware.store import CORRUPT, FILE_NAME, LOADED, MISSING, pack_record
-from firmware.ticks import TICKS_MAX
-from firmware.trial import (
     R_CHATTER,
     R_EXCURSION,
     R_GROWING,
@@ -32,10 +27,14 @@ from firmware.trial import (
     R_SILENCE,
     R_STOPPED,
     R_TIMEOUT,
+    RELAY_DONE,
     TRIAL_KEPT,
     TRIAL_REVERTED,
     TRIAL_RUNNING,
+    relay_ultimate,
 )
+from firmware.store import CORRUPT, FILE_NAME, LOADED, MISSING, pack_record
+from firmware.ticks import TICKS_MAX
 from firmware.version import MAJOR, MINOR, PATCH
 from heap import no_alloc
 
@@ -648,15 +647,14 @@ def test_relay_test_oscillates_and_measures():
         # the loop takes over from the operating point's duty, not from the last relay edge
         rig.step(2)  # the duty slews back from the edge at 5 % a step
         assert abs(rig.app.duty_q27 - bias) < (3277 << 12) // 4, (rig.app.duty_q27, bias)
-        relay = rig.app._relay
+        relay = rig.app.relay
         assert relay.state == RELAY_DONE and relay.cycles_done == 3
-        ku, pu_s = rig.app.relay_result()
+        ku, pu_s = relay_ultimate(relay.result(), rig.app.period_us)
         # hall averaging delays the measurement: a finite oscillation with Ku of order 4d/(pi a)
         assert 0.001 < ku < 1 and 0.02 < pu_s < 2, (ku, pu_s)
         # the same measurement over the wire, raw: the host computes the board's Ku from it
         reply = rig.ok(p.T_RELAY_RESULT)
         assert reply == relay.result() and reply[:4] == (RELAY_DONE, 3, 3277, RPM_ONE)
-        assert relay_ultimate(reply, rig.app.period_us) == (ku, pu_s)
     finally:
         _done(rig)
 
