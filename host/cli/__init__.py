@@ -7,7 +7,6 @@ command runs, so ``host --help`` and ``host capture`` start fast.
 
 from __future__ import annotations
 
-import ast
 import importlib
 import importlib.util
 import signal
@@ -76,16 +75,18 @@ class LazyGroup(click.Group):
 
 
 def _command_doc(module_name: str) -> str | None:
-    """The docstring of ``command`` in the module's source (click's help for it), or None if
-    the module or the function is not there."""
+    """The docstring of ``command`` in the module's source (click's help for it), read without
+    running the module; None if the module or the docstring is not there."""
     spec = importlib.util.find_spec(module_name)
     if spec is None or spec.origin is None:
         return None
-    tree = ast.parse(Path(spec.origin).read_text(encoding="utf-8"))
-    for node in tree.body:
-        if isinstance(node, ast.FunctionDef) and node.name == "command":
-            return ast.get_docstring(node, clean=False)
-    return None
+    source = Path(spec.origin).read_text(encoding="utf-8")
+    start = source.find("\ndef command(")
+    opening = source.find('"""', start)
+    closing = source.find('"""', opening + 3)
+    if start < 0 or opening < 0 or closing < 0:
+        return None
+    return source[opening + 3:closing]
 
 
 def _not_built(name: str) -> click.Command:
