@@ -1,9 +1,9 @@
 """numba's ``njit`` when it is installed, the plain Python function when it is not.
 
-The tuner's inner loops (`host.tuning.closedloop`, `host.tuning.discrete`) are written once, as
-scalar code that is valid Python and valid numba.  Compiled, a firefly run takes a fraction of a
-second; as plain Python (`plain`) the same code gives the same numbers, some hundred times
-slower: `host.tuning.closedloop`'s reference driver run so is the benchmark's baseline.
+The tuner's inner loops (`host.tuning.kernels`, `host.tuning.discrete`) are written once, as
+scalar code that is valid Python and valid numba.  As plain Python (`plain`) the same code gives
+the same numbers, far slower: `host.tuning.kernels.loop` run so is the benchmark's baseline
+(bench/bench_tune.py, docs/tuning.md).
 
 Integer semantics match: numba's int64 ``>>`` floors and ``&`` is two's complement on
 negatives, as Python ints do, and the firmware keeps every value inside +-2**30.

@@ -1,8 +1,8 @@
 """The ``host`` command line: one group, commands loaded on first use.
 
-Each command lives in its own module and exposes a click command named
-``command``; heavy imports (scipy, control, matplotlib) happen only when that
-command runs, so ``host --help`` and ``host capture`` start fast.
+Each command lives in its own module and exposes a click command named ``command``; a
+command imports numpy, numba, scipy, control or matplotlib only when it runs, and the
+command list of ``host --help`` reads each command's help from its source, importing none.
 """
 
 from __future__ import annotations

@@ -65,7 +65,7 @@ def discretise(num, den, rate_hz: float) -> DiscretePlant:
         raise ValueError("the model's num and den must be finite, non-zero polynomials")
     if num.size >= den.size:
         raise ValueError("the model must be strictly proper (more poles than zeros)")
-    from scipy import signal  # not at import: ~1.7 s that host autotune and push need not pay
+    from scipy import signal  # not at import: autotune and push never discretise
 
     dt_s = 1.0 / rate_hz
     a, b, c, d = signal.tf2ss(num, den)
