@@ -11,7 +11,7 @@ force either.
 A running firmware disables Ctrl-C on its serial line (binary frames must not interrupt it),
 so mpremote cannot break in: the host first sends ``repl`` (the firmware stops the motor,
 turns Ctrl-C back on and leaves its loop); a board that does not answer a ping is taken to run
-something else, and mpremote connects directly.  An emulated board (`hil_sim.registry`) is
+something else, and mpremote connects directly.  An emulated board (`host.board.registry`) is
 flashed by copying into its board folder and power-cycling it.
 """
 

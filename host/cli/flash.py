@@ -31,7 +31,7 @@ def command(port: str, board: str, mpy: bool | None, yes: bool, baud: int) -> No
     Flashing stops the motor.  A port served by `host sim` is flashed by writing the emulated
     board's folder and power-cycling it.
     """
-    from hil_sim import registry
+    from host.board import registry
 
     click.echo(f"Flashing {port} stops the motor: the firmware leaves its control loop "
                "with duty 0 and the board resets", err=True)

@@ -77,7 +77,7 @@ def command(plant, params, realtime, speed, seed, board_dir, fresh, firmware_dir
                    baud=baud, firmware_src=firmware_dir, plant_options=options)
     _schedule_faults(sim, hall_dropout, hall_glitch, serial_corrupt, serial_drop, brake_at,
                      power_cut_at, power_off)
-    from hil_sim import registry
+    from host.board import registry
 
     reboots: list[int] = []  # SIGUSR1 only records; the serve loop acts between two periods
     previous = signal.signal(signal.SIGTERM, _interrupt)

@@ -12,8 +12,7 @@ import sys
 import pytest
 
 from firmware import protocol as p
-from hil_sim import registry
-from host.board import flash
+from host.board import flash, registry
 from host.errors import HostError
 from tests.hosttools import host, run
 from tests.peer import Peer
