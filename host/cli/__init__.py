@@ -1,15 +1,17 @@
 """The ``host`` command line: one group, commands loaded on first use.
 
-Each command lives in its own module and exposes a click command named
-``command``; heavy imports (scipy, control, matplotlib) happen only when that
-command runs, so ``host --help`` and ``host capture`` start fast.
+Each command lives in its own module and exposes a click command named ``command``; a
+command imports numpy, numba, scipy, control or matplotlib only when it runs, and the
+command list of ``host --help`` reads each command's help from its source, importing none.
 """
 
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import signal
 import sys
+from pathlib import Path
 
 import click
 
@@ -40,16 +42,30 @@ COMMANDS = {
     "serve": "host.cli.serve",
     "dashboard": "host.cli.dashboard",
 }
+_LISTING = "host.listing"  # ctx.meta key: format_commands is asking for the help texts
 
 
 class LazyGroup(click.Group):
     def list_commands(self, ctx: click.Context) -> list[str]:
         return sorted(COMMANDS)
 
+    def format_commands(self, ctx: click.Context, formatter: click.HelpFormatter) -> None:
+        """The command list of ``host --help``, each command's help read from its module's
+        source: listing the commands imports none of them (nor numpy, numba, ...)."""
+        ctx.meta[_LISTING] = True
+        try:
+            super().format_commands(ctx, formatter)
+        finally:
+            del ctx.meta[_LISTING]
+
     def get_command(self, ctx: click.Context, name: str) -> click.Command | None:
         module_name = COMMANDS.get(name)
         if module_name is None:
             return None
+        if ctx.meta.get(_LISTING):
+            doc = _command_doc(module_name)
+            if doc is not None:
+                return click.Command(name, help=doc)
         try:
             module = importlib.import_module(module_name)
         except ModuleNotFoundError as exc:
@@ -57,6 +73,21 @@ class LazyGroup(click.Group):
                 raise
             return _not_built(name)
         return module.command
+
+
+def _command_doc(module_name: str) -> str | None:
+    """The docstring of ``command`` in the module's source (click's help for it), read without
+    running the module; None if the module or the docstring is not there."""
+    spec = importlib.util.find_spec(module_name)
+    if spec is None or spec.origin is None:
+        return None
+    source = Path(spec.origin).read_text(encoding="utf-8")
+    start = source.find("\ndef command(")
+    opening = source.find('"""', start)
+    closing = source.find('"""', opening + 3)
+    if start < 0 or opening < 0 or closing < 0:
+        return None
+    return source[opening + 3:closing]
 
 
 def _not_built(name: str) -> click.Command:

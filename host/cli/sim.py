@@ -88,7 +88,7 @@ def command(plant, params, realtime, speed, seed, board_dir, fresh, firmware_dir
                      power_cut_at, power_off)
     if grade_step_at is not None:
         sim.grade_step(grade_percent, at_s=grade_step_at)
-    from hil_sim import registry
+    from host.board import registry
 
     reboots: list[int] = []  # SIGUSR1 only records; the serve loop acts between two periods
     previous = signal.signal(signal.SIGTERM, _interrupt)

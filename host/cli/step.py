@@ -25,7 +25,6 @@ import json
 import math
 
 import click
-import numpy as np
 
 from firmware import protocol_host as protocol
 from firmware.fixedpoint import RPM_MAX_Q4, RPM_ONE
@@ -163,6 +162,8 @@ def command(port: str, rpm: float | None, from_rpm: float, hill_duty: float | No
     if code:
         raise click.exceptions.Exit(code)
     capture.ended_early(summary, (capture.COMPLETED,))
+    import numpy as np  # only once there is a log to read
+
     run = read_run(output)
     cut = faults.blocking(int(np.bitwise_or.reduce(run.columns["faults"].astype(np.int64))))
     if cut:  # the board cut the duty during the step: the figures would measure the cut
