@@ -70,20 +70,29 @@ def stream(lnk: linkmod.Link, decimation: int) -> None:
     lnk.request(p.T_STREAM, (p.STREAM_BASIC, decimation))
 
 
+def next_frame(lnk: linkmod.Link, timeout_s: float) -> linkmod.Frame | None:
+    """The next telemetry frame (waiting up to ``timeout_s``), None if none came; HostError if
+    the port went or the board reset (a reset board is at rest)."""
+    try:
+        frame = lnk.telemetry.get(timeout=timeout_s)
+    except queue.Empty:
+        return None
+    if frame.ftype == linkmod.T_PORT_GONE:
+        raise HostError(f"port {lnk.port}: {frame.payload.decode()}")
+    if frame.ftype == p.T_BOOT:
+        raise HostError(f"board on {lnk.port} reset: it is at rest after a reset")
+    return frame
+
+
 def latest(lnk: linkmod.Link, wait_s: float) -> Live | None:
     """The newest frame in the link's queue (waiting up to ``wait_s`` for one), or None."""
-    frame = None
     deadline = time.monotonic() + wait_s
-    while True:
-        try:
-            frame = lnk.telemetry.get(timeout=max(0.0, deadline - time.monotonic())
-                                      if frame is None else 0)
-        except queue.Empty:
+    frame = next_frame(lnk, max(0.0, deadline - time.monotonic()))
+    while frame is not None:
+        newer = next_frame(lnk, 0)
+        if newer is None:
             break
-        if frame.ftype == linkmod.T_PORT_GONE:
-            raise HostError(f"port {lnk.port}: {frame.payload.decode()}")
-        if frame.ftype == p.T_BOOT:
-            raise HostError(f"board on {lnk.port} reset: it is at rest after a reset")
+        frame = newer
     if frame is None:
         return None
     _, sp, rpm, duty, mask, _ = telemetry.decode(frame.ftype, frame.payload)

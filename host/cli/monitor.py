@@ -7,7 +7,6 @@ names every command uses (`host.faults`), the frame rate and the frames lost or 
 
 from __future__ import annotations
 
-import queue
 import time
 
 import click
@@ -15,7 +14,7 @@ import click
 from firmware import protocol_host as protocol
 from host import faults
 from host.board import link as linkmod
-from host.board import telemetry
+from host.board import motion, telemetry
 from host.board.state import hall_text
 from host.errors import HostError
 
@@ -62,14 +61,9 @@ def _show(lnk: linkmod.Link, tracker: telemetry.Tracker, seconds: float | None) 
     hall = ""
     row = None
     while seconds is None or time.monotonic() - t0 < seconds:
-        try:
-            frame = lnk.telemetry.get(timeout=REFRESH_S)
-        except queue.Empty:
+        frame = motion.next_frame(lnk, REFRESH_S)
+        if frame is None:
             continue
-        if frame.ftype == linkmod.T_PORT_GONE:
-            raise HostError(f"port {lnk.port}: {frame.payload.decode()}")
-        if frame.ftype == protocol.T_BOOT:
-            raise HostError(f"board on {lnk.port} reset")
         row = telemetry.decode(frame.ftype, frame.payload)
         try:
             tracker.update(frame.seq, row[0], frame.rx_s)
