@@ -6,8 +6,12 @@ CPython's ``ast`` finds, the items ``test_x[mpy64]`` (the unix port, ``micropyth
 ``sys.executable``) and ``test_x[mpy32]`` (the WebAssembly port under Node.js, 31-bit small ints
 and 2**30-period ticks like RP2040 and ESP32).
 
-Each module runs once per interpreter per session, in a subprocess started when collection ends
-(all in parallel, output to a file), through ``mprunner.py``; its items read that run's result.
+Each module runs once per interpreter per session, in a subprocess (output to a file) through
+``mprunner.py``; its items read that run's result.  A single pytest process starts every module's
+runs when collection ends, all in parallel.  A pytest-xdist worker, which collects every module
+but runs only those sent to it, starts a module's runs at its first item instead; the module's
+CPython items come first, so they run while the interpreters do.  ``--dist loadfile`` (the
+Makefile's) keeps a module's items on one worker, so each module still runs once per interpreter.
 Without Node.js or the npm package the mpy32 items skip, except when CI=true, where they fail.
 """
 
@@ -218,6 +222,7 @@ def pytest_configure(config: pytest.Config) -> None:
     config.pluginmanager.register(Summary(config), "mpplugin-summary")
 
 
+@pytest.hookimpl(trylast=True)  # after CPython's Module: the file's CPython items run first
 def pytest_collect_file(file_path: Path, parent: pytest.Collector):
     if (file_path.suffix == ".py" and file_path.name.startswith("test_")
             and file_path.parent == _firmware_dir(parent.config)):
@@ -225,13 +230,28 @@ def pytest_collect_file(file_path: Path, parent: pytest.Collector):
     return None
 
 
+def _in_xdist_worker(config: pytest.Config) -> bool:
+    return hasattr(config, "workerinput")
+
+
+def _start_module(config: pytest.Config, path: Path, names: list[str]) -> None:
+    for interp in INTERPRETERS:
+        config.stash[RUNS].start(interp, path, names)
+
+
 def pytest_collection_finish(session: pytest.Session) -> None:
-    if session.config.option.collectonly:
+    if session.config.option.collectonly or _in_xdist_worker(session.config):
         return
-    runs = session.config.stash[RUNS]
     for item in session.items:
         if isinstance(item, MpItem):
-            runs.start(item.interp, item.path, item.names)
+            _start_module(session.config, item.path, item.names)
+
+
+def pytest_runtest_setup(item: pytest.Item) -> None:
+    """In an xdist worker: start the module's interpreters at its first item, CPython or not."""
+    if _in_xdist_worker(item.config) and item.path.parent == _firmware_dir(item.config):
+        names = item.names if isinstance(item, MpItem) else _test_names(item.path)
+        _start_module(item.config, item.path, names)
 
 
 def pytest_sessionfinish(session: pytest.Session) -> None:
@@ -239,24 +259,29 @@ def pytest_sessionfinish(session: pytest.Session) -> None:
 
 
 class Summary:
-    """Counts the firmware tests' outcomes per interpreter for the terminal summary."""
+    """Counts the firmware tests' outcomes per interpreter for the terminal summary.
+
+    From the reports' node ids alone: under xdist the process that prints the summary
+    collects nothing, its workers' reports are all it sees.
+    """
 
     def __init__(self, config: pytest.Config):
         self.config = config
         self.interp: dict[str, str] = {}  # nodeid -> interpreter
         self.outcome: dict[str, str] = {}  # nodeid -> passed / failed / skipped
 
-    def pytest_collection_finish(self, session: pytest.Session) -> None:
-        firmware = _firmware_dir(self.config)
-        for item in session.items:
-            if isinstance(item, MpItem):
-                self.interp[item.nodeid] = item.interp
-            elif item.path.parent == firmware:
-                self.interp[item.nodeid] = "cpython"
+    def _interp(self, nodeid: str) -> str | None:
+        path = self.config.rootpath / nodeid.split("::")[0]
+        if path.parent != _firmware_dir(self.config):
+            return None
+        return next((i for i in INTERPRETERS if nodeid.endswith(f"[{i}]")), "cpython")
 
     def pytest_runtest_logreport(self, report: pytest.TestReport) -> None:
         if report.nodeid not in self.interp:
-            return
+            interp = self._interp(report.nodeid)
+            if interp is None:
+                return
+            self.interp[report.nodeid] = interp
         if report.when == "call" or report.outcome != "passed":
             if self.outcome.get(report.nodeid, "passed") == "passed":
                 self.outcome[report.nodeid] = report.outcome

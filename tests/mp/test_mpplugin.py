@@ -104,3 +104,23 @@ def test_without_node_mpy32_skips_but_fails_under_ci(run, monkeypatch):
     result = run(source)
     assert outcomes(result)["test_a[mpy32]"] == "FAILED"
     assert "node (Node.js) not found" in result.stdout.str()
+
+
+def test_under_xdist_each_module_runs_once_per_interpreter_and_is_summed(run, pytester):
+    """Every xdist worker collects every module: only the one that runs it starts its runs."""
+    log = pytester.path / "imports.log"
+    source = ("import sys\n"
+              "try:\n"
+              f"    open({str(log)!r}, 'a').write(sys.implementation.name + ' ' + __name__"
+              " + '\\n')\n"
+              "except OSError:\n"
+              "    pass  # the WebAssembly port sees its own file system only\n\n"
+              "def test_a():\n    pass\n")
+    (pytester.path / "tests" / "firmware").mkdir(parents=True)
+    (pytester.path / "tests" / "firmware" / "test_two.py").write_text(source)
+    result = run(source, "-n", "2", "--dist", "loadfile")
+    assert result.ret == 0, result.stdout.str()
+    # (CPython imports each module in each worker: collecting is importing)
+    runs = sorted(line for line in log.read_text().splitlines() if line.startswith("micro"))
+    assert runs == ["micropython test_mod", "micropython test_two"], runs
+    assert "firmware tests passed: cpython 2, mpy64 2" in result.stdout.str()
