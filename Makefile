@@ -50,10 +50,15 @@ lint: $(STAMP) $(STUBS)
 	exit $$status
 
 # Lint and pytest both run, so one pass reports every problem; non-zero if either failed.
+# pytest in TEST_WORKERS processes (pytest-xdist; auto: one per CPU, 0: this process only).
+# loadfile keeps each file in one worker: a module's emulator session or browser starts once,
+# each firmware module runs once per MicroPython. docs/testing.md has why and the timings.
+TEST_WORKERS ?= auto
+XDIST := -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
 test: setup
 	@status=0; \
 	$(MAKE) --no-print-directory lint || status=1; \
-	$(BIN)/python -m pytest -q || status=1; \
+	$(BIN)/python -m pytest -q $(XDIST) || status=1; \
 	exit $$status
 
 bench: setup

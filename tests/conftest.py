@@ -15,3 +15,18 @@ for _dir in (HERE.parent, HERE, HERE / "firmware", HERE / "mp"):
         sys.path.insert(0, str(_dir))
 
 pytest_plugins = ["mpplugin"]
+
+
+# The files that take longest, by basename (a test file's folder may change, its name stays).
+# Under the Makefile's `pytest -n N --dist loadfile --no-loadscope-reorder` the workers take
+# files in collection order: these start first, so none of them starts last and runs alone.
+LONG_FIRST = ("test_chain.py", "test_dashboard.py", "test_trial.py", "test_firefly.py",
+              "test_autotune.py", "test_operate.py", "test_serve.py", "test_paper_step.py",
+              "test_identify_emulator.py", "test_robustness.py", "test_fuzz.py")
+
+
+def pytest_collection_modifyitems(items: list) -> None:
+    """The long files first; the order within each file is kept (the sort is stable)."""
+    rank = {name: i for i, name in enumerate(LONG_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank))
+               if item.path.parent.name != "firmware" else len(rank))

@@ -11,6 +11,7 @@ import io
 import json
 import os
 import shutil
+import signal
 import time
 from urllib.parse import urlparse
 
@@ -19,7 +20,7 @@ import pytest
 
 from host import dashboard, gainsfile, modelfile
 from host.runlog import read_run
-from tests.hosttools import gains, host, one_line_error
+from tests.hosttools import gains, host, one_line_error, run
 from tests.test_serve import proc
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -170,6 +171,12 @@ def test_dashboard_plots_live_steps_into_the_run_log_and_stops(tmp_path):
 
 
 def test_dashboard_errors_are_one_line(tmp_path):
-    one_line_error(host("dashboard", "/dev/no-such-board", "--no-browser"), "no-such-board")
-    one_line_error(host("dashboard", "/dev/no-such-board", "--no-browser", "--model",
-                        str(tmp_path / "m.json")), "--model and --gains go together")
+    # in this process: host.dashboard (bokeh) is imported already; a new interpreter would
+    # import it again for each error (the command sets SIGTERM's handler: put it back)
+    previous = signal.getsignal(signal.SIGTERM)
+    try:
+        one_line_error(run("dashboard", "/dev/no-such-board", "--no-browser"), "no-such-board")
+        one_line_error(run("dashboard", "/dev/no-such-board", "--no-browser", "--model",
+                           str(tmp_path / "m.json")), "--model and --gains go together")
+    finally:
+        signal.signal(signal.SIGTERM, previous)
