@@ -4,7 +4,7 @@ In closed loop at ``--setpoint-rpm`` the firmware's relay (``T_RELAY``) switches
 between bias +- d on the sign of the speed error, with a hysteresis eps (by default three times
 the speed's largest sample-to-sample change at the operating point, at least 0.25 rpm); the
 speed then oscillates near the loop's phase crossover.  The board measures
-`firmware.app.Config`'s ``relay_cycles`` cycles after its start transient and ends the relay.
+`firmware.config.Config`'s ``relay_cycles`` cycles after its start transient and ends the relay.
 The host records the test with the capture engine and measures each cycle itself, between upward
 crossings of the setpoint interpolated between samples (`host.tuning.zn.relay_cycles`): a control
 period is ~5 % of the bench motor's period, so whole samples would jitter the period by that
@@ -29,22 +29,22 @@ of the Nyquist curve, G(j 2 pi / Pu) = -1 / Ku -- run on the firmware's fixed-po
 
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 
 import click
 
-from firmware import excite
 from firmware import protocol_host as protocol
-from firmware.app import Config, duty_limits_q27
+from firmware.config import Config, duty_limits_q27
 from firmware.fixedpoint import DUTY_ONE, RPM_ONE
+from firmware.fixedpoint_host import gain_to_q23
 from firmware.pid import period_us
 from host import faults
 from host.board import capture, settle
 from host.board import link as linkmod
 from host.errors import HostError
 from host.files import gainsfile
+from host.files.readfile import sha256_hex
 from host.tuning import zn
 
 DUTY_MAX = 0.95  # the firmware's output limit
@@ -57,15 +57,15 @@ RESOLUTION_STEPS = 16  # an oscillation within this many resolution steps is war
 STOPPING_FAULTS = protocol.FAULT_ESTOP | protocol.FAULT_HALL | protocol.FAULT_BRAKE
 METHOD = "relay-zn"
 BOARD_ABORTS = {
-    excite.RELAY_ABORT_OVERSPEED: "over-speed",
-    excite.RELAY_ABORT_TIMEOUT: "no oscillation of its cycles within its timeout",
-    excite.RELAY_ABORT_AMPLITUDE: "the speed left the setpoint by more than its limit",
+    protocol.RELAY_ABORT_OVERSPEED: "over-speed",
+    protocol.RELAY_ABORT_TIMEOUT: "no oscillation of its cycles within its timeout",
+    protocol.RELAY_ABORT_AMPLITUDE: "the speed left the setpoint by more than its limit",
 }
 
 
 def end_rows(d: float, rate_hz: int) -> int:
     """Rows of duty within d/2 of the bias that mean the relay has ended: 3 more than a switch
-    spends there while the firmware's duty slew (`firmware.app.Config`) ramps it."""
+    spends there while the firmware's duty slew (`firmware.config.Config`) ramps it."""
     cfg = Config()
     slew = duty_limits_q27(cfg.duty_max_pct, cfg.duty_slew_pct_per_s, rate_hz)[1] / DUTY_ONE
     return 3 + math.ceil(d / slew)
@@ -144,7 +144,7 @@ def board_estimate(lnk: linkmod.Link, rate_hz: int) -> dict:
     out = {"state": res["state"], "cycles": res["cycles"],
            "amplitude_rpm": res["pp_sum_rpm_q4"] / (2 * RPM_ONE * res["cycles"])
            if res["cycles"] else None, "ku": None, "pu_s": None}
-    ult = excite.relay_ultimate(raw, period_us(rate_hz))
+    ult = protocol.relay_ultimate(raw, period_us(rate_hz))
     if ult is not None:
         out["ku"], out["pu_s"] = ult
     return out
@@ -179,13 +179,13 @@ def warnings(a_rpm: float, eps: float, ult: zn.Ultimate, board: dict) -> list[st
 def write_gains(path: str, row: dict, rate_hz: int, setpoint_rpm: float, csv_path: str) -> None:
     from host.tuning import relay  # numpy, numba: only to write the gains
 
-    q23 = [round(row[k] * (1 << 23)) for k in ("kp", "ki", "kd")]
-    digest = hashlib.sha256(open(csv_path, "rb").read()).hexdigest()
+    q23 = [gain_to_q23(row[k]) for k in ("kp", "ki", "kd")]
+    digest = sha256_hex(csv_path)
     objective = {"name": "none: Ziegler-Nichols PID rule from a relay test",
                  "horizon_s": relay.PREDICTION_HORIZON_S, "setpoint_rpm": setpoint_rpm,
                  "units": "predicted on a first-order-plus-dead-time fit of the test"}
     method_row = {k: v for k, v in row.items() if k in gainsfile.METHOD_FIELDS}
-    gainsfile.write(path, gainsfile.Gains(*q23, METHOD, rate_hz, relay.D_FILTER_HZ, objective,
+    gainsfile.write(path, gainsfile.Gains(*q23, METHOD, rate_hz, Config.d_filter_hz, objective,
                                           digest, {METHOD: method_row}))
 
 
@@ -275,7 +275,7 @@ def command(port: str, amplitude: float, hysteresis_rpm: float | None, setpoint_
     where = f"relay test on {port}"
     if board is None:
         raise HostError(f"{where}: {summary['stop_reason']} (log in {csv_path})")
-    if board["state"] != excite.RELAY_DONE:
+    if board["state"] != protocol.RELAY_DONE:
         why = BOARD_ABORTS.get(board["state"], f"state {board['state']}")
         raise HostError(f"{where}: the board aborted its relay after {board['cycles']} cycles: "
                         f"{why} (log in {csv_path})")
