@@ -33,6 +33,8 @@ change R0 -> R1 (see `host.tuning.metrics.StepMetrics`).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from firmware.fixedpoint import RPM_ONE
@@ -42,10 +44,33 @@ from host.tuning import kernels, loopconfig, metrics, operating
 from host.tuning.discrete import DiscretePlant
 
 
+def current_headroom_duty(plant: DiscretePlant, accel_limit_rpm_per_s: float | None) -> float:
+    """The power stage's current limit as a headroom on the plant's input (duty; inf: none).
+
+    A motor at its current limit accelerates at a fixed rate (its torque at the limit less
+    the load, over the inertia): ``accel_limit_rpm_per_s``, read off a log.  On the model's
+    dominant first order, rpm' = (K u - rpm) / tau, so a current-limited input is
+    u <= rpm / K + a tau / K: the headroom, with K the DC gain and tau the slowest pole's time
+    constant.  For a DC motor that is the physics itself (the current is (v - Ke w) / R, and
+    K u - rpm is proportional to v - Ke w); for other models, an approximation.
+    """
+    if accel_limit_rpm_per_s is None:
+        return math.inf
+    if not (math.isfinite(accel_limit_rpm_per_s) and accel_limit_rpm_per_s > 0):
+        raise ValueError("the acceleration limit must be a positive number of rpm/s")
+    z = np.abs(np.linalg.eigvals(plant.a))
+    z = z[(z > 0) & (z < 1)]
+    k = operating.dc_gain(plant)
+    if z.size == 0 or not (math.isfinite(k) and k > 0):
+        raise ValueError("an acceleration limit needs a stable plant with a positive DC gain")
+    tau_s = -plant.dt_s / math.log(float(z.max()))
+    return accel_limit_rpm_per_s * tau_s / k
+
+
 def simulate(plant: DiscretePlant, gains: loopconfig.SwarmGains, setpoint_q4,
              config: loopconfig.LoopConfig, step_rpm: float | None = None, record: bool = True,
              compiled: bool = True, start: operating.OperatingPoint | None = None,
-             load_duty=None) -> metrics.LoopRun:
+             load_duty=None, headroom_duty: float = math.inf) -> metrics.LoopRun:
     """Run the loop for every gain set in ``gains`` over the setpoint sequence.
 
     Parameters
@@ -71,6 +96,9 @@ def simulate(plant: DiscretePlant, gains: loopconfig.SwarmGains, setpoint_q4,
         A load at the plant's input, in duty (fraction): added to the applied duty before the
         plant, per control step (shape (T,)) or from step 0 on (a scalar).  A hill is a
         negative step of it: the motor needs more duty for the same speed.  None: no load.
+    headroom_duty : float
+        The power stage's current limit (`current_headroom_duty`): the plant's input (duty
+        and load) is at most its speed over the DC gain plus this.  inf: no limit.
     """
     if abs(plant.dt_s - config.dt_s) > 1e-12:
         raise ValueError("the plant was discretised at another rate than the loop's")
@@ -89,7 +117,10 @@ def simulate(plant: DiscretePlant, gains: loopconfig.SwarmGains, setpoint_q4,
         np.asarray(load_duty, dtype=float), (steps,)).copy()
     if not np.all(np.isfinite(load)):
         raise ValueError("load_duty must be finite")
-    args = _kernel_args(plant, gains, sp, n_sp, config, step_rpm, traces, start, load)
+    if not headroom_duty > 0:
+        raise ValueError("headroom_duty must be > 0")
+    args = _kernel_args(plant, gains, sp, n_sp, config, step_rpm, traces, start, load,
+                        headroom_duty)
     if compiled and jit.COMPILED:
         kernels.lockstep(*args)
     else:  # in plain Python, candidate by candidate on Python numbers is the fastest
@@ -106,7 +137,8 @@ def simulate(plant: DiscretePlant, gains: loopconfig.SwarmGains, setpoint_q4,
                            figures)
 
 
-def _kernel_args(plant, gains, sp, n_sp, config, step_rpm, traces, start, load) -> list:
+def _kernel_args(plant, gains, sp, n_sp, config, step_rpm, traces, start, load,
+                 headroom_duty=math.inf) -> list:
     """`kernels.loop`'s arguments: flat arrays, outputs and scratch included.  No step
     (``step_rpm`` None) is passed as a step to the start's own speed, which the kernel does not
     measure."""
@@ -125,7 +157,9 @@ def _kernel_args(plant, gains, sp, n_sp, config, step_rpm, traces, start, load) 
             np.zeros(traces), np.zeros(traces, dtype=np.int64), np.zeros(traces, dtype=np.int64),
             np.full(n * kernels.METRICS, np.nan), x.ravel(),
             np.full(n * (delay + 1), start.rpm_q4, dtype=np.int64),
-            np.array([start.rpm if step_rpm is None else step_rpm, config.dt_s, start.rpm]),
+            np.array([start.rpm if step_rpm is None else step_rpm, config.dt_s, start.rpm,
+                      1.0 / operating.dc_gain(plant) if math.isfinite(headroom_duty) else 0.0,
+                      headroom_duty]),
             np.ascontiguousarray(load, dtype=float)]
 
 
