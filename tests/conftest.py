@@ -20,9 +20,10 @@ pytest_plugins = ["mpplugin"]
 # The files that take longest, by basename (a test file's folder may change, its name stays).
 # Under the Makefile's `pytest -n N --dist loadfile --no-loadscope-reorder` the workers take
 # files in collection order: these start first, so none of them starts last and runs alone.
-LONG_FIRST = ("test_chain.py", "test_dashboard.py", "test_trial.py", "test_firefly.py",
-              "test_autotune.py", "test_operate.py", "test_serve.py", "test_paper_step.py",
-              "test_identify_emulator.py", "test_robustness.py", "test_fuzz.py")
+LONG_FIRST = ("test_chain.py", "test_dashboard.py", "test_hill_sil.py", "test_trial.py",
+              "test_firefly.py", "test_autotune.py", "test_operate.py", "test_serve.py",
+              "test_paper_step.py", "test_identify_emulator.py", "test_robustness.py",
+              "test_fuzz.py")
 
 
 def pytest_collection_modifyitems(items: list) -> None:
