@@ -11,6 +11,7 @@ import io
 import json
 import os
 import shutil
+import signal
 import time
 from urllib.parse import urlparse
 
@@ -21,7 +22,7 @@ from host.board import dashboard
 from host.files import gainsfile, modelfile
 from host.files.runlog import read_run
 from tests.board.test_serve import proc
-from tests.hosttools import gains, host, one_line_error, paper_model
+from tests.hosttools import gains, host, one_line_error, paper_model, run
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
@@ -171,9 +172,15 @@ def test_dashboard_plots_live_steps_into_the_run_log_and_stops(tmp_path):
 
 
 def test_dashboard_errors_are_one_line(tmp_path):
-    one_line_error(host("dashboard", "/dev/no-such-board", "--no-browser"), "no-such-board")
-    one_line_error(host("dashboard", "/dev/no-such-board", "--no-browser", "--model",
-                        str(tmp_path / "m.json")), "--model and --gains go together")
+    # in this process: host.dashboard (bokeh) is imported already; a new interpreter would
+    # import it again for each error (the command sets SIGTERM's handler: put it back)
+    previous = signal.getsignal(signal.SIGTERM)
+    try:
+        one_line_error(run("dashboard", "/dev/no-such-board", "--no-browser"), "no-such-board")
+        one_line_error(run("dashboard", "/dev/no-such-board", "--no-browser", "--model",
+                           str(tmp_path / "m.json")), "--model and --gains go together")
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def test_dashboard_trial_keeps_good_gains_and_refuses_unsafe_ones(tmp_path):
