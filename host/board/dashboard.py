@@ -67,6 +67,7 @@ class Session:
         self.extended = extended
         self.model, self.gains = model, gains
         self.prediction: tuple[list[float], list[float]] | None = None
+        self.prediction_error: str | None = None
         self.link = linkmod.Link(url)
         try:
             self.info = linkmod.hello(self.link)
@@ -89,6 +90,15 @@ class Session:
         self._reader = threading.Thread(target=self._read, name="dashboard telemetry",
                                         daemon=True)
         self._reader.start()
+        if model is not None and gains is not None:  # compile the loop before the first step
+            threading.Thread(target=self._warm, args=(model, gains), name="dashboard warm-up",
+                             daemon=True).start()
+
+    def _warm(self, model: Model, gains: Gains) -> None:
+        try:
+            predict(model, gains, 0.0, 1.0, 0.1)
+        except HostError as exc:
+            self.prediction_error = f"steps will not be predicted: {exc}"
 
     def _read(self) -> None:
         self.cap.run(None, lambda cap: None)
@@ -137,16 +147,24 @@ class Session:
         amp = round((rpm - base) * RPM_ONE)
         if amp == 0:
             raise HostError(f"step to {rpm:g} rpm: the setpoint is {base:g} rpm already")
-        predicted = ""
-        if self.model is not None and self.gains is not None:
-            t, w = predict(self.model, self.gains, base, rpm, seconds)
         self.link.request(protocol.T_STEP, (1, amp, round(seconds * 1000)))
-        if self.model is not None and self.gains is not None:
-            now = self.latest()  # after the request (the prediction may take a JIT compile)
-            t0 = now.t_s if now is not None else 0.0  # the board steps at its next period
+        if self.model is None or self.gains is None:
+            return f"step {base:g} -> {rpm:g} rpm for {seconds:g} s"
+        now = self.latest()  # the board steps at its next period
+        t0 = now.t_s if now is not None else 0.0
+        model, gains = self.model, self.gains
+
+        def draw() -> None:  # off the page's event loop: the first may compile the loop
+            try:
+                t, w = predict(model, gains, base, rpm, seconds)
+            except HostError as exc:
+                self.prediction_error = str(exc)
+                return
             self.prediction = ((t + t0).tolist(), w.tolist())
-            predicted = f" (predicted by {self.gains.method}'s gains on the model: dashed)"
-        return f"step {base:g} -> {rpm:g} rpm for {seconds:g} s" + predicted
+
+        threading.Thread(target=draw, name="dashboard prediction", daemon=True).start()
+        return (f"step {base:g} -> {rpm:g} rpm for {seconds:g} s (predicted by {gains.method}'s "
+                "gains on the model: dashed)")
 
     def stop(self) -> str:
         """End any test and cut the setpoint to 0 (the wheel coasts down); never refused."""

@@ -121,6 +121,8 @@ def make_document(session: dashboard.Session, window_s: float, out_dir: str):
                 status.text = f"host: {exc}"
             if session.ended:
                 status.text += f" | telemetry ended: {session.ended}"
+            if session.prediction_error:
+                said.text, session.prediction_error = f"host: {session.prediction_error}", None
             running = session.trial_running()
             if not running and session.trial_outcome and session.trial_outcome != told[0]:
                 told[0] = said.text = session.trial_outcome

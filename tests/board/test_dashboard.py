@@ -114,7 +114,8 @@ def test_dashboard_plots_live_steps_into_the_run_log_and_stops(tmp_path):
                 wait_for(page, f"{model(page, 'said')}.text.startsWith('step')")
                 time.sleep(1.0)
                 second = plot_area(page)
-                drawn = page.evaluate(f"Array.from({model(page, 'prediction')}.data.rpm)")
+                drawn = wait_for(page, f"{model(page, 'prediction')}.data.rpm.length && "
+                                 f"Array.from({model(page, 'prediction')}.data.rpm)")
                 drawn_t = page.evaluate(f"Array.from({model(page, 'prediction')}.data.t)")
                 time.sleep(1.5)
                 if os.environ.get("UPDATE_SCREENSHOT"):
