@@ -102,6 +102,7 @@ class App:
         self._holding = 0  # the host holds a nonzero setpoint: its silence is a fault
         self._ramp_sp_q12 = -1  # >= 0 while the comm-timeout ramp runs
         self._center = 0  # the operating point an excitation started from
+        self._env_q4 = 0  # a setpoint test's envelope: the largest |speed - setpoint| it allows
         self._return_mode = _MODE_IDLE
         # the mailbox: `post` writes it (values first, req last), the control step empties it
         self.req = 0
@@ -237,12 +238,11 @@ class App:
                 return self.pid.step(self._center, rpm) + (off << DUTY_AMP_SHIFT)  # a hill
             sp = self._center + off
             self.setpoint_q4 = sp
-            a = self._gen.amp
-            a = a + a if a > 0 else -a - a
+            a = self._env_q4
             d = rpm - self._center
             if d > a or d < -a:
-                # the speed left the test's envelope (2 x amplitude around where it started):
-                # the loop is not the one to identify on; back to holding that speed
+                # the speed left the test's envelope around its setpoint: the loop is not
+                # the one to identify on; back to holding that speed
                 self._end_test()
                 return self._mode_duty(rpm, cut)
             return self.pid.step(sp, rpm)
@@ -420,7 +420,12 @@ class App:
         if target == p.TARGET_DUTY:
             self._center = self.duty_q27
         else:
-            self._center = self.target_q4
+            self._center = c = self.target_q4
+            a = self._gen.amp
+            a = a if a > 0 else -a
+            d = rpm - c
+            d = (d if d > 0 else -d) + a  # where the speed starts, as far again as the test
+            self._env_q4 = d if d > a + a else a + a  # goes, or 2 x the amplitude
             if mode == _MODE_IDLE:
                 self.pid.reset(rpm, 0)
         self._gen.start()

@@ -1,5 +1,6 @@
 """The speed envelope of a setpoint (closed-loop) excitation: the board ends the test and holds
-the speed it started from once the measured speed leaves start +- 2 x amplitude.
+the speed it started from once the measured speed leaves the test's setpoint +- 2 x amplitude
+(or, for a speed that starts further off, that distance + the amplitude).
 
 Plain functions and asserts only: tests/mp runs this file in both MicroPython ports too.
 """
@@ -86,6 +87,29 @@ def test_the_envelope_is_twice_the_amplitude():
         _trip(rig, 200 - 42)
         rig.step(60)
         assert rig.app.mode == MODE_SPEED
+    finally:
+        rmdir_all(rig.board.fs_root)
+
+
+def test_a_test_started_before_the_speed_settled_is_bounded_by_where_it_started():
+    """A speed still on its way to the setpoint (the held loop slow, a step started early) is
+    no excursion: the envelope is as wide as the start was off, plus the amplitude."""
+    rig = _rig("env_late")
+    try:
+        rig.ok(p.T_SET_SETPOINT, (200 * RPM_ONE,))
+        rig.step(2)
+        _trip(rig, 100)  # far below 200 - 2 x 20
+        rig.ok(p.T_PRBS, _PRBS)
+        rig.step(60)
+        assert rig.app.mode == MODE_EXCITE  # not ended at its start
+        _trip(rig, 190)  # on its way up, and back to where it started: still inside
+        rig.step(30)
+        _trip(rig, 100)
+        rig.step(30)
+        assert rig.app.mode == MODE_EXCITE
+        _trip(rig, 200 - 125)  # further off than it started + the amplitude: it ends
+        rig.step(30)
+        assert rig.app.mode == MODE_SPEED and rig.app.target_q4 == 200 * RPM_ONE
     finally:
         rmdir_all(rig.board.fs_root)
 
