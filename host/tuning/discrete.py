@@ -65,13 +65,34 @@ def discretise(num, den, rate_hz: float) -> DiscretePlant:
         raise ValueError("the model's num and den must be finite, non-zero polynomials")
     if num.size >= den.size:
         raise ValueError("the model must be strictly proper (more poles than zeros)")
-    from scipy import signal  # not at import: autotune and push never discretise
+    from scipy.linalg import expm  # not at import: autotune and push never discretise
 
     dt_s = 1.0 / rate_hz
-    a, b, c, d = signal.tf2ss(num, den)
-    ad, bd, cd, _, _ = signal.cont2discrete((a, b, c, d), dt_s, method="zoh")
-    num_z, den_z = signal.ss2tf(ad, bd, cd, np.zeros((1, 1)))
-    return DiscretePlant(ad, bd, cd, np.asarray(num_z[0]), np.asarray(den_z), dt_s)
+    a, b, c = _controllable_form(num, den)
+    n = a.shape[0]
+    em = np.vstack((np.hstack((a, b)), np.zeros((1, n + 1))))
+    ms = expm(dt_s * em)[:n, :]  # the zero-order hold: exp([[A, B], [0, 0]] dt)
+    ad, bd = ms[:, :n], ms[:, n:]
+    den_z = np.poly(ad)
+    num_z = np.poly(ad - np.dot(bd, np.atleast_2d(c[0, :]))) + (np.zeros(1) - 1) * den_z
+    return DiscretePlant(ad, bd, c, num_z, den_z, dt_s)
+
+
+def _controllable_form(num: np.ndarray, den: np.ndarray):
+    """(A, B, C) of ``num/den`` in controllable canonical form: scipy.signal's tf2ss step by
+    step (its normalisation, padding and products), so the matrices are the same bits without
+    importing scipy.signal; the plant is strictly proper, so D = 0."""
+    num, den = np.atleast_2d(num / den[0]), den / den[0]
+    lead = 0
+    while lead < num.shape[1] - 1 and abs(num[0, lead]) <= 1e-14:
+        lead += 1  # scipy's normalize drops near-zero leading numerator terms
+    num = num[:, lead:]
+    k = den.size
+    num = np.hstack((np.zeros((1, k - num.shape[1])), num))
+    a = np.r_[-np.array([den[1:]]), np.eye(k - 2, k - 1)]
+    b = np.eye(k - 1, 1)
+    c = num[:, 1:] - np.outer(num[:, 0], den[1:])
+    return a, b, c
 
 
 def with_input_delay(plant: DiscretePlant, samples: int) -> DiscretePlant:

@@ -94,13 +94,37 @@ def discrete_ultimate(plant: DiscretePlant, delay_samples: int) -> Ultimate:
 
 def continuous_ultimate(num, den) -> Ultimate:
     """Ku and Pu of the continuous model under P control, or an infinite Ku when it has none."""
-    import control
-
-    g = control.tf(np.asarray(num, float), np.asarray(den, float))
-    gm, _, w180, _ = control.margin(g)  # w180: the gain margin's (phase) crossover
+    gm, w180 = _gain_margin(np.asarray(num, float), np.asarray(den, float))
     if not (np.isfinite(gm) and np.isfinite(w180) and w180 > 0):
         return Ultimate(math.inf, math.nan, math.nan, "continuous model: infinite gain margin")
     return Ultimate(float(gm), 2.0 * np.pi / float(w180), float(w180), "continuous model")
+
+
+def _gain_margin(num: np.ndarray, den: np.ndarray) -> tuple[float, float]:
+    """(gain margin, its phase-crossover frequency rad/s) of ``num/den``: python-control's
+    ``margin`` (its polynomial method for a continuous transfer function, the crossing of the
+    negative real axis whose gain margin is nearest 1 in log) step by step, in numpy, so the
+    values are the same without importing python-control; (inf, nan) where it has none."""
+    num, den = (p[np.flatnonzero(p)[0]:] if np.any(p) else np.zeros(1) for p in (num, den))
+    num_iw = 1j ** np.arange(len(num) - 1, -1, -1) * num  # the polynomials at s = i w
+    den_iw = 1j ** np.arange(len(den) - 1, -1, -1) * den
+    im_h = np.polysub(np.polymul(num_iw.imag, den_iw.real), np.polymul(num_iw.real, den_iw.imag))
+    w = np.roots(im_h)  # Im H(iw) = 0
+    w = np.real(w[np.isreal(w)])
+    w = w[w >= 0.0]
+    s = np.atleast_1d(1j * w).astype(complex, copy=False)
+    with np.errstate(all="ignore"):
+        resp = np.polyval(num, s) / np.polyval(den, s)
+    w, resp = w[resp <= 0.0], resp[resp <= 0.0]  # the negative real axis only
+    order = np.argsort(w)
+    w, resp = w[order], resp[order]
+    with np.errstate(all="ignore"):
+        gm = 1.0 / np.abs(resp)
+    if not gm.shape[0] or np.isinf(gm).all():
+        return math.inf, math.nan
+    with np.errstate(all="ignore"):
+        nearest = np.where(np.abs(np.log(gm)) == np.min(np.abs(np.log(gm))))
+    return gm[nearest][0], w[nearest][0]
 
 
 def relay_ultimate(relay_amplitude: float, oscillation_amplitude: float, period_s: float,
