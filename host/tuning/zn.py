@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from firmware.protocol_host import describing_ku
+from host.tuning import brent
 from host.tuning.discrete import DiscretePlant, frequency_grid, plant_response
 
 
@@ -63,8 +64,6 @@ RULES = {
 def discrete_ultimate(plant: DiscretePlant, delay_samples: int) -> Ultimate:
     """Ku and Pu of the sampled loop ``Ku * z**-delay * G_zoh(z)`` (its first phase crossover)."""
 
-    from scipy import optimize  # not at import: host autotune says "no such port" at once
-
     def phase_deg(w):
         return np.degrees(np.unwrap(np.angle(plant_response(plant, w, delay_samples))))
 
@@ -87,7 +86,7 @@ def discrete_ultimate(plant: DiscretePlant, delay_samples: int) -> Ultimate:
             seg = phase_deg(np.array([w_lo, x]))
             return seg[1] - seg[0] + offset
 
-        w180 = optimize.brentq(crossing, w_lo, w_hi, xtol=1e-12 * w_hi)
+        w180 = brent.brentq(crossing, w_lo, w_hi, xtol=1e-12 * w_hi)
     gain = abs(plant_response(plant, np.array([w180]), delay_samples)[0])
     return Ultimate(1.0 / gain, 2.0 * np.pi / w180, float(w180), source)
 

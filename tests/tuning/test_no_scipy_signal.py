@@ -1,6 +1,7 @@
-"""The tuner's linear algebra without scipy.signal and python-control (a fast `host tune`):
-`discretise` gives the very bits scipy.signal's tf2ss, cont2discrete (zoh) and ss2tf give, and
-`continuous_ultimate` the gain margin python-control's `margin` finds."""
+"""The tuner without scipy.signal, python-control and scipy.optimize (a fast `host tune`):
+`discretise` gives the very bits scipy.signal's tf2ss, cont2discrete (zoh) and ss2tf give,
+`continuous_ultimate` the gain margin python-control's `margin` finds, `brent.brentq` the root
+scipy.optimize.brentq finds."""
 
 import numpy as np
 import pytest
@@ -79,7 +80,7 @@ def test_continuous_ultimate_is_python_controls_margin():
     assert finite > 50  # the plants reach -180 deg often enough to test the crossing
 
 
-def test_the_zn_tuner_imports_neither_scipy_signal_nor_control():
+def test_the_zn_tuner_imports_no_scipy_signal_control_or_optimize():
     import subprocess
     import sys
 
@@ -88,7 +89,53 @@ def test_the_zn_tuner_imports_neither_scipy_signal_nor_control():
     code = ("import sys\nfrom host.tuning import zn, discrete\n"
             "zn.continuous_ultimate([40.0], [1.0, 2.0, 3.0, 1.0])\n"
             "zn.discrete_ultimate(discrete.discretise([40.0], [1.0, 2.0], 200.0), 1)\n"
-            "print(sorted({'scipy.signal', 'control'} & set(sys.modules)))")
+            "print(sorted({'scipy.signal', 'control', 'scipy.optimize'} & set(sys.modules)))")
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True,
                          text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+def test_brentq_is_scipys_to_the_bit():
+    from scipy import optimize
+
+    from host.tuning import brent
+
+    rng = np.random.default_rng(5)
+    roots = 0
+    for _ in range(600):
+        c, r = rng.normal(size=4), rng.uniform(-1.0, 1.0)
+
+        def f(x, c=c, r=r):
+            return ((x - r) * (c[0] + c[1] * x * x) + c[2] * np.sin(3 * (x - r)) * (x - r)
+                    + c[3] * (x - r) ** 3)
+
+        a, b = -1.0 - rng.random(), 1.0 + rng.random()
+        for xtol in (1e-12 * b, 2e-12, 1e-6):
+            try:
+                want = optimize.brentq(f, a, b, xtol=xtol)
+            except ValueError:
+                with pytest.raises(ValueError):
+                    brent.brentq(f, a, b, xtol)
+                continue
+            assert brent.brentq(f, a, b, xtol) == want, (c, r, a, b, xtol)
+            roots += 1
+    assert roots > 1000
+
+
+def test_discrete_ultimate_is_the_same_bits_as_with_scipys_brentq(monkeypatch):
+    from scipy import optimize
+
+    from host.tuning import brent, zn
+
+    for num, den in _plants(60, seed=9):
+        plant = discrete.discretise(num, den, 200.0)
+        for delay in (1, 2):
+            try:
+                ours = zn.discrete_ultimate(plant, delay)
+            except ValueError:
+                continue
+            with monkeypatch.context() as m:
+                m.setattr(brent, "brentq", lambda f, a, b, xtol: optimize.brentq(f, a, b,
+                                                                                 xtol=xtol))
+                theirs = zn.discrete_ultimate(plant, delay)
+            assert ours == theirs or (ours.ku == theirs.ku == np.inf)  # every field: ==
