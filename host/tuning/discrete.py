@@ -257,13 +257,10 @@ def margins(plant: DiscretePlant, ctl: ControllerTf, delay_samples: int,
         g_p = plant_response(plant, w_rad_s, delay_samples)
         g_i, g_d = g_p / (z - 1.0), g_p * (z - 1.0) / (z - ctl.a)
     n = ctl.kp.size
-    gm, pm = np.empty(n), np.empty(n)
+    gm, pm, ms = np.empty(n), np.empty(n), np.empty(n)
     _margins_kernel(g_p, g_i, g_d, np.asarray(ctl.kp, float), np.asarray(ctl.ki_dt, float),
-                    np.asarray(ctl.b, float), gm, pm)
+                    np.asarray(ctl.b, float), gm, pm, ms)
     stable = closed_loop_stable(plant, ctl, delay_samples)
-    loop = (np.asarray(ctl.kp, float)[:, None] * g_p + np.asarray(ctl.ki_dt, float)[:, None]
-            * g_i + np.asarray(ctl.b, float)[:, None] * g_d)
-    ms = 1.0 / np.min(np.abs(1.0 + loop), axis=1)
     return Margins(np.where(stable, gm, -np.inf), np.where(stable, pm, -np.inf), stable,
                    np.where(stable, ms, np.inf))
 
@@ -304,9 +301,10 @@ def _noise_parts_of(num_z: bytes, den_z: bytes, dt_s: float, delay_samples: int,
 
 
 @jit.kernel
-def _margins_kernel(g_p, g_i, g_d, kp, ki_dt, b, gm_db, pm_deg):
+def _margins_kernel(g_p, g_i, g_d, kp, ki_dt, b, gm_db, pm_deg, ms):
     """Per candidate, the smallest margin over the grid's crossings, linearly interpolated
-    between samples: -180 deg (Im L changes sign where Re L < 0) and |L| = 1.
+    between samples: -180 deg (Im L changes sign where Re L < 0) and |L| = 1; and the peak
+    sensitivity Ms = 1 / min |1 + L| over the grid's samples.
 
     The loop gain on the whole grid first, then where it may cross, then the crossings
     themselves: the first two are loops over the grid that LLVM vectorises."""
@@ -315,10 +313,13 @@ def _margins_kernel(g_p, g_i, g_d, kp, ki_dt, b, gm_db, pm_deg):
     near = np.empty(points, dtype=np.bool_)
     for j in range(len(kp)):
         kp_j, ki_j, b_j = kp[j], ki_dt[j], b[j]
+        closest = math.inf
         for k in range(points):
             l1 = kp_j * g_p[k] + ki_j * g_i[k] + b_j * g_d[k]
             re[k], im[k] = l1.real, l1.imag
             mag[k] = l1.real * l1.real + l1.imag * l1.imag - 1.0  # |L|^2 - 1: no sqrt
+            closest = min(closest, (1.0 + l1.real) ** 2 + l1.imag * l1.imag)  # |1 + L|^2
+        ms[j] = 1.0 / math.sqrt(closest)
         near[0] = False
         for k in range(1, points):
             near[k] = ((im[k - 1] * im[k] <= 0.0 and im[k - 1] != im[k])

@@ -314,17 +314,21 @@ def test_margins_on_the_shared_parts_equal_those_computed_afresh():
             again = discrete.margins(discrete.discretise(num, den, config.rate_hz), ctl, delay)
             afresh = discrete.margins(plant, ctl, delay, discrete.frequency_grid(plant.dt_s))
             for m in (again, afresh):
-                for f in ("gain_margin_db", "phase_margin_deg", "stable"):
+                for f in ("gain_margin_db", "phase_margin_deg", "stable", "ms"):
                     assert np.array_equal(getattr(m, f), getattr(shared, f)), (delay, f)
             assert 5 < shared.stable.sum() < 40 and np.isfinite(shared.gain_margin_db).any()
-    gm, pm = np.empty(3), np.empty(3)
+    gm, pm, ms = np.empty(3), np.empty(3), np.empty(3)
     g = discrete.plant_response(plant, discrete.frequency_grid(plant.dt_s), 1)
     parts = [g, g * 0.5, g * 0.25]
-    discrete._margins_kernel(*parts, ctl.kp[:3], ctl.ki_dt[:3], ctl.b[:3], gm, pm)
-    gm_py, pm_py = np.empty(3), np.empty(3)
+    discrete._margins_kernel(*parts, ctl.kp[:3], ctl.ki_dt[:3], ctl.b[:3], gm, pm, ms)
+    gm_py, pm_py, ms_py = np.empty(3), np.empty(3), np.empty(3)
     jit.plain(discrete._margins_kernel)(*parts, ctl.kp[:3], ctl.ki_dt[:3], ctl.b[:3], gm_py,
-                                        pm_py)
+                                        pm_py, ms_py)
     assert np.array_equal(gm, gm_py) and np.array_equal(pm, pm_py)
+    loop = (ctl.kp[:3, None] * parts[0] + ctl.ki_dt[:3, None] * parts[1]
+            + ctl.b[:3, None] * parts[2])
+    assert ms == pytest.approx(1.0 / np.min(np.abs(1.0 + loop), axis=1), rel=1e-12)
+    assert np.array_equal(ms, ms_py)
 
 
 def test_paper_open_loop_numbers():
