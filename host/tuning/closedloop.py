@@ -132,9 +132,9 @@ def simulate(plant: DiscretePlant, gains: loopconfig.SwarmGains, setpoint_q4,
     shape = (steps, n)
     return metrics.LoopRun(np.arange(steps) * config.dt_s,
                            rpm.reshape(shape) if record else None,
-                           meas.reshape(shape).astype(np.int64) if record else None,
-                           duty.reshape(shape).astype(np.int64) if record else None, config,
-                           figures)
+                           meas.reshape(shape).astype(np.int64, copy=False) if record else None,
+                           duty.reshape(shape).astype(np.int64, copy=False) if record else None,
+                           config, figures)
 
 
 def _kernel_args(plant, gains, sp, n_sp, config, step_rpm, traces, start, load,
