@@ -21,6 +21,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from firmware.fixedpoint import DUTY_ONE, GAIN_Q, KD_MAX, KI_MAX, KP_MAX, RPM_MAX_Q4
+from host import jit
 from host.tuning import closedloop, discrete, firefly, limits, loopconfig, metrics, operating, zn
 
 _GAIN_MAX = np.array([KP_MAX, KI_MAX, KD_MAX], float)
@@ -254,9 +255,8 @@ def _hill(problem: Problem, sg: loopconfig.SwarmGains,
     run = closedloop.simulate(problem.plant, sg, np.full(steps, start.rpm_q4), problem.config,
                               start=start, load_duty=problem.ride.hill_duty,
                               headroom_duty=problem.headroom_duty())
-    measured = np.rint(np.clip(run.rpm * 16.0, -RPM_MAX_Q4, RPM_MAX_Q4)) / 16.0
     band = hill_band_rpm(operating.dc_gain(problem.plant), problem.ride.hill_duty)
-    return hill_metrics(measured, start.rpm_q4 / 16.0, band, problem.config.dt_s), run
+    return _hill_figures(run.rpm, start.rpm_q4 / 16.0, band, problem.config.dt_s, True), run
 
 
 def hill(problem: Problem, gains: np.ndarray) -> tuple[HillMetrics, metrics.LoopRun]:
@@ -277,14 +277,38 @@ def hill_metrics(measured_rpm: np.ndarray, hold_rpm: float, band_rpm: float,
     """A hill's figures from the measured speed (rpm, (T,) or (T, N), one row a control
     period from the load's first step) against the speed held, ``band_rpm`` the recovery band:
     the tuner's prediction and `host step --hill`'s measurement are this one function."""
-    dev = np.abs(np.asarray(measured_rpm, float) - hold_rpm)
-    if dev.ndim == 1:
-        dev = dev[:, None]
-    steps = dev.shape[0]
-    outside = dev > band_rpm
-    last = np.where(outside.any(axis=0), steps - 1 - np.argmax(outside[::-1], axis=0), -1)
-    recovery = np.where(last >= steps - 1, np.inf, (last + 1) * dt_s)
-    return HillMetrics(dev.sum(axis=0) * dt_s, dev.max(axis=0), recovery)
+    return _hill_figures(measured_rpm, hold_rpm, band_rpm, dt_s, False)
+
+
+def _hill_figures(rpm: np.ndarray, hold_rpm: float, band_rpm: float, dt_s: float,
+                  measure: bool) -> HillMetrics:
+    """`hill_metrics` of ``rpm`` ((T,) or (T, N)); ``measure``: of the true speed, first
+    quantised to rpm_q4 as the board measures it."""
+    rpm = np.asarray(rpm, float)
+    trace = np.ascontiguousarray(rpm[:, None] if rpm.ndim == 1 else rpm)
+    if not trace.shape[0]:
+        raise ValueError("a hill's figures need at least one sample")
+    n = trace.shape[1]
+    iae, peak, last = np.zeros(n), np.zeros(n), np.full(n, -1, dtype=np.int64)
+    _hill_kernel(trace, float(hold_rpm), float(band_rpm), measure, iae, peak, last)
+    recovery = np.where(last >= trace.shape[0] - 1, np.inf, (last + 1) * dt_s)
+    return HillMetrics(iae * dt_s, peak, recovery)
+
+
+@jit.kernel
+def _hill_kernel(rpm, hold, band, measure, iae, peak, last):
+    """One pass over the trace, time-major: per candidate the sum and the peak of |rpm - hold|
+    and the last sample outside ``band`` (-1: none)."""
+    for k in range(rpm.shape[0]):
+        for j in range(rpm.shape[1]):
+            v = rpm[k, j]
+            if measure:
+                v = np.rint(min(max(v * 16.0, -RPM_MAX_Q4), RPM_MAX_Q4)) / 16.0
+            dev = abs(v - hold)
+            iae[j] += dev
+            peak[j] = max(peak[j], dev)
+            if dev > band:
+                last[j] = k
 
 
 def _hard_misses(m: metrics.StepMetrics, mg: discrete.Margins,

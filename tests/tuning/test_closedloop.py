@@ -13,7 +13,7 @@ from firmware.config import Config
 from firmware.fixedpoint import DUTY_ONE, RPM_MAX_Q4
 from firmware.fixedpoint_host import gain_to_q23
 from host import jit
-from host.tuning import closedloop, discrete, kernels, loopconfig, metrics, operating
+from host.tuning import closedloop, discrete, engine, kernels, loopconfig, metrics, operating
 from host.tuning.loopconfig import LoopConfig
 
 PAPER_NUM = [8.86, 0.9537]
@@ -527,3 +527,41 @@ def test_the_current_limit_holds_the_acceleration_and_both_drivers_agree():
                                        np.zeros(sp.shape[0]), headroom)
         kernel(*args)
         assert np.array_equal(args[6], limited.rpm[:, 0]), kernel
+
+
+def _hill_numpy(rpm, hold, band, dt, measure):
+    """The hill's figures as whole-array numpy, the formulas the kernel replaces."""
+    rpm = np.asarray(rpm, float)
+    if measure:
+        rpm = np.rint(np.clip(rpm * 16.0, -RPM_MAX_Q4, RPM_MAX_Q4)) / 16.0
+    dev = np.abs(rpm - hold)
+    dev = dev[:, None] if dev.ndim == 1 else dev
+    outside = dev > band
+    last = np.where(outside.any(axis=0), dev.shape[0] - 1 - np.argmax(outside[::-1], axis=0), -1)
+    recovery = np.where(last >= dev.shape[0] - 1, np.inf, (last + 1) * dt)
+    return dev.sum(axis=0) * dt, dev.max(axis=0), recovery
+
+
+def test_the_hill_figures_in_one_pass_equal_the_whole_array_formulas():
+    # a droop and recovery per candidate, one that never recovers, one never outside the band,
+    # one beyond the rpm_q4 range; the tuner's (measured from the true speed) and the board log's
+    rng = np.random.default_rng(5)
+    steps, n, hold, band, dt = 400, 6, 150.0, 2.0, 0.005
+    t = np.arange(steps)[:, None]
+    rpm = hold - rng.uniform(0.5, 8.0, n) * np.exp(-t / rng.uniform(5, 80, n)) * (t > 3)
+    rpm += rng.normal(0.0, 0.05, (steps, n))
+    rpm[:, 1] = hold - 5.0  # never recovers
+    rpm[:, 2] = hold + 0.3  # never outside
+    rpm[100:, 3] = 5000.0  # clipped at the measurement's range
+    for measure in (True, False):
+        for trace in (rpm, rpm[:, 0]):
+            got = engine._hill_figures(trace, hold, band, dt, measure)
+            want = _hill_numpy(trace, hold, band, dt, measure)
+            for a, b in zip((got.iae_rpm_s, got.max_dev_rpm, got.recovery_s), want, strict=True):
+                assert a == pytest.approx(b, rel=1e-12, abs=0.0), measure
+    got = engine._hill_figures(rpm, hold, band, dt, True)
+    assert np.isinf(got.recovery_s[1]) and got.recovery_s[2] == 0.0
+    assert got.max_dev_rpm[3] == pytest.approx(RPM_MAX_Q4 / 16 - hold)
+    iae, peak, last = np.zeros(n), np.zeros(n), np.full(n, -1, dtype=np.int64)
+    jit.plain(engine._hill_kernel)(rpm, hold, band, True, iae, peak, last)
+    assert np.array_equal(iae * dt, got.iae_rpm_s) and np.array_equal(peak, got.max_dev_rpm)
