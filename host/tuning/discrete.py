@@ -278,10 +278,23 @@ def duty_noise_gain(plant: DiscretePlant, ctl: ControllerTf, delay_samples: int)
     where the closed loop is unstable).
     """
     f_i, f_d, g = _noise_parts(plant, delay_samples, ctl.a)
-    kp, ki, b = (np.asarray(v, float)[:, None] for v in (ctl.kp, ctl.ki_dt, ctl.b))
-    c = kp + ki * f_i + b * f_d
-    gain = np.sqrt(np.mean(np.abs(c / (1.0 + c * g)) ** 2, axis=1))
+    kp, ki, b = (np.ascontiguousarray(v, dtype=float) for v in (ctl.kp, ctl.ki_dt, ctl.b))
+    gain = np.empty(kp.size)
+    _noise_kernel(f_i, f_d, g, kp, ki, b, gain)
     return np.where(closed_loop_stable(plant, ctl, delay_samples), gain, np.inf)
+
+
+@jit.kernel
+def _noise_kernel(f_i, f_d, g, kp, ki_dt, b, gain):
+    """Per candidate, the rms over the grid of |C/(1 + C g)|, C = kp + ki_dt f_i + b f_d."""
+    points = len(g)
+    for j in range(len(kp)):
+        total = 0.0
+        for k in range(points):
+            c = kp[j] + ki_dt[j] * f_i[k] + b[j] * f_d[k]
+            h = c / (1.0 + c * g[k])
+            total += h.real * h.real + h.imag * h.imag
+        gain[j] = math.sqrt(total / points)
 
 
 def _noise_parts(plant: DiscretePlant, delay_samples: int, a: float):

@@ -565,3 +565,22 @@ def test_the_hill_figures_in_one_pass_equal_the_whole_array_formulas():
     iae, peak, last = np.zeros(n), np.zeros(n), np.full(n, -1, dtype=np.int64)
     jit.plain(engine._hill_kernel)(rpm, hold, band, True, iae, peak, last)
     assert np.array_equal(iae * dt, got.iae_rpm_s) and np.array_equal(peak, got.max_dev_rpm)
+
+
+def test_the_duty_noise_kernel_equals_the_whole_array_formula():
+    # the rms of |C/(1 + L)| over the noise grid, compiled and as plain Python, against numpy
+    config = LoopConfig()
+    rng = np.random.default_rng(8)
+    q = np.rint(rng.uniform(0, 1, (30, 3)) * [0.05, 2.0, 0.004] * 2**23).astype(np.int64)
+    ctl = loopconfig.swarm_gains(q[:, 0], q[:, 1], q[:, 2], config).controller_tf()
+    plant = discrete.discretise([400.0], np.polymul([0.5, 1], [0.05, 1]), config.rate_hz)
+    f_i, f_d, g = discrete._noise_parts(plant, 1, ctl.a)
+    c = ctl.kp[:, None] + ctl.ki_dt[:, None] * f_i + ctl.b[:, None] * f_d
+    want = np.sqrt(np.mean(np.abs(c / (1.0 + c * g)) ** 2, axis=1))
+    got, plain = np.empty(30), np.empty(30)
+    discrete._noise_kernel(f_i, f_d, g, ctl.kp, ctl.ki_dt, ctl.b, got)
+    jit.plain(discrete._noise_kernel)(f_i, f_d, g, ctl.kp, ctl.ki_dt, ctl.b, plain)
+    assert got == pytest.approx(want, rel=1e-12) and plain == pytest.approx(want, rel=1e-12)
+    stable = discrete.closed_loop_stable(plant, ctl, 1)
+    assert 0 < stable.sum() < 30
+    assert np.array_equal(discrete.duty_noise_gain(plant, ctl, 1), np.where(stable, got, np.inf))
