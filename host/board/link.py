@@ -91,7 +91,10 @@ class Link:
         self.telemetry: queue.Queue[Frame] = queue.Queue()
         self.keep_telemetry = False
         self.gone: str | None = None  # why the port stopped working, once it has
-        self.boots = 0  # boot frames seen since the link opened: each is a board reset
+        self.boots = 0  # boot frames seen since the link opened
+        # whether a reply came: a boot frame before the first one is the board starting up as
+        # the port opened (every command answered came after it), not a reset to report
+        self._answered = False
         self.late_replies = 0  # replies no request waited for (late or stale): dropped
         self.rx_bytes = 0
         self.repl = False  # the board printed MicroPython's REPL, and no frame since
@@ -341,6 +344,7 @@ class Link:
     def _on_frame(self, ftype: int, seq: int, payload: memoryview) -> None:
         self.repl = False  # a frame: the firmware runs (again)
         if ftype in (protocol.T_ACK, protocol.T_NAK):
+            self._answered = True
             with self._cond:
                 if self._expected(ftype, seq, payload):
                     self._reply = (ftype, bytes(payload))
@@ -350,7 +354,8 @@ class Link:
             return
         if ftype == protocol.T_BOOT:
             self.boots += 1
-            self.telemetry.put(Frame(ftype, seq, bytes(payload), time.monotonic()))
+            if self._answered:  # a reset after the board answered us: what it held is gone
+                self.telemetry.put(Frame(ftype, seq, bytes(payload), time.monotonic()))
         elif ftype in (protocol.T_TELEM, protocol.T_TELEM_EXT) and self.keep_telemetry:
             self.telemetry.put(Frame(ftype, seq, bytes(payload), time.monotonic()))
 

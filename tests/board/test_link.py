@@ -195,3 +195,21 @@ def test_a_board_back_from_the_repl_answers_again():
         time.sleep(0.1)
         assert not lnk.repl and lnk.boots == 1
         assert lnk.request(p.T_GET_GAINS) == (1, 2, 3)
+
+
+_BOOT = b"\x00" + p.encode(p.T_BOOT, 0, bytes([0, 1, 0, 200, 0, 0]))
+
+
+def test_a_boot_before_the_first_reply_is_the_start_up_not_a_reset():
+    """The port opened as the board booted (a host quicker than the board's first period): its
+    boot frame precedes every reply, so nothing the host set was lost and no capture or settle
+    may call it a reset; one after a reply is a reset and reaches them."""
+    port = FakePort()
+    port.send(_BOOT)
+    with _link(port) as lnk:
+        time.sleep(0.1)
+        lnk.request(p.T_PING)
+        assert lnk.boots == 1 and lnk.telemetry.empty()
+        port.send(_BOOT)
+        time.sleep(0.1)
+        assert lnk.boots == 2 and lnk.telemetry.get(timeout=1.0).ftype == p.T_BOOT
