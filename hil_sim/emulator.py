@@ -116,6 +116,7 @@ class Emulator:
         self._schedule: list = []
         self._schedule_seq = itertools.count()
         self._lock = threading.Lock()
+        self._close_lock = threading.Lock()  # one close at a time: each step of it once
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.error: BaseException | None = None  # what stopped the thread, if anything
@@ -146,19 +147,23 @@ class Emulator:
         return self
 
     def close(self) -> None:
+        """Stop the thread, quit the firmware, close the pty; idempotent and safe from two
+        threads at once (a test's timer pulling the emulator away while its `finally` closes
+        it): a second call waits for the first and finds nothing left to close."""
         self._stop.set()
-        if self._thread is not None:
-            self._thread.join(timeout=10)
-            self._thread = None
-        try:
-            self.fw.close()
-        finally:
-            if self.pty is not None:
-                self.pty.close()
-            self._folder_lock.release()
-            if self._tmp_dir:
-                shutil.rmtree(self._tmp_dir, ignore_errors=True)
-                self._tmp_dir = None
+        with self._close_lock:
+            if self._thread is not None:
+                self._thread.join(timeout=10)
+                self._thread = None
+            try:
+                self.fw.close()
+            finally:
+                if self.pty is not None:
+                    self.pty.close()
+                self._folder_lock.release()
+                if self._tmp_dir:
+                    shutil.rmtree(self._tmp_dir, ignore_errors=True)
+                    self._tmp_dir = None
 
     def __enter__(self) -> Emulator:
         try:

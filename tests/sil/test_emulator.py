@@ -20,6 +20,7 @@ from silhelp import FIXTURE, flash_test_app, records
 
 from firmware import protocol_host as protocol
 from firmware.fixedpoint import RPM_ONE
+from hil_sim.board_folder import FolderLock
 from hil_sim.emulator import Emulator
 from host.files.runlog import read_run
 
@@ -188,6 +189,36 @@ def test_hung_control_loop_is_detected_and_the_watchdog_resets(tmp_path):
     assert len(sim.hangs) == 1 and 0.14 <= sim.hangs[0] <= 0.16
     kinds = [kind for _, kind, _ in sim.events]
     assert kinds == ["boot", "hang", "watchdog", "boot"]
+
+
+def test_two_threads_closing_at_once_both_return_and_free_the_folder(tmp_path):
+    """`tests/sil_safety.capture_with_loss` pulls the emulator away from a timer thread while
+    its `finally` closes it too: the two closes must not both close one pty, process or lock
+    (a Bad file descriptor, or a pipe closed under the other's wait)."""
+    import threading
+
+    for _ in range(3):
+        sim = make_sim(tmp_path).start()
+        sim.wait_until(0.02)
+        both = threading.Barrier(2)
+        errors = []
+
+        def close(sim=sim, both=both, errors=errors) -> None:
+            both.wait()
+            try:
+                sim.close()
+            except BaseException as exc:  # whatever a close lets escape is the bug
+                errors.append(repr(exc))
+
+        closers = [threading.Thread(target=close) for _ in range(2)]
+        for t in closers:
+            t.start()
+        for t in closers:
+            t.join()
+        assert errors == [] and sim.pty.master == -1 and not sim.fw.alive
+        lock = FolderLock(sim.board_dir)
+        lock.acquire()  # the board folder is free for the next emulator
+        lock.release()
 
 
 def test_a_crash_leaves_the_board_dead_with_duty_zero(tmp_path):
