@@ -78,6 +78,8 @@ class Capture:
             self._end(frame.payload.decode())
             return False
         if frame.ftype == protocol.T_BOOT:
+            if frame.at_open:  # the board started up as the port opened: nothing was lost
+                return True
             self._end("the board reset (boot message received)")
             return False
         if self.ext and frame.ftype == protocol.T_TELEM:

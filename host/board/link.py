@@ -31,6 +31,9 @@ class Frame(NamedTuple):
     seq: int
     payload: bytes
     rx_s: float  # host monotonic time of arrival
+    # a boot frame before the board's first reply on this link: the board starting up as the
+    # port opened (every command answered came after it), not a reset that lost what it held
+    at_open: bool = False
 
 
 # What MicroPython prints when its REPL takes the serial line (the banner when main.py returns,
@@ -92,9 +95,7 @@ class Link:
         self.keep_telemetry = False
         self.gone: str | None = None  # why the port stopped working, once it has
         self.boots = 0  # boot frames seen since the link opened
-        # whether a reply came: a boot frame before the first one is the board starting up as
-        # the port opened (every command answered came after it), not a reset to report
-        self._answered = False
+        self._answered = False  # a reply came: later boot frames are resets (Frame.at_open)
         self.late_replies = 0  # replies no request waited for (late or stale): dropped
         self.rx_bytes = 0
         self.repl = False  # the board printed MicroPython's REPL, and no frame since
@@ -354,8 +355,8 @@ class Link:
             return
         if ftype == protocol.T_BOOT:
             self.boots += 1
-            if self._answered:  # a reset after the board answered us: what it held is gone
-                self.telemetry.put(Frame(ftype, seq, bytes(payload), time.monotonic()))
+            self.telemetry.put(Frame(ftype, seq, bytes(payload), time.monotonic(),
+                                     not self._answered))
         elif ftype in (protocol.T_TELEM, protocol.T_TELEM_EXT) and self.keep_telemetry:
             self.telemetry.put(Frame(ftype, seq, bytes(payload), time.monotonic()))
 

@@ -80,6 +80,8 @@ def next_frame(lnk: linkmod.Link, timeout_s: float) -> linkmod.Frame | None:
     if frame.ftype == linkmod.T_PORT_GONE:
         raise HostError(f"port {lnk.port}: {frame.payload.decode()}")
     if frame.ftype == p.T_BOOT:
+        if frame.at_open:  # the board started up as the port opened: nothing was lost
+            return next_frame(lnk, timeout_s)
         raise HostError(f"board on {lnk.port} reset: it is at rest after a reset")
     return frame
 

@@ -200,16 +200,21 @@ def test_a_board_back_from_the_repl_answers_again():
 _BOOT = b"\x00" + p.encode(p.T_BOOT, 0, bytes([0, 1, 0, 200, 0, 0]))
 
 
-def test_a_boot_before_the_first_reply_is_the_start_up_not_a_reset():
+def test_a_boot_before_the_first_reply_is_the_start_up_not_a_reset(tmp_path):
     """The port opened as the board booted (a host quicker than the board's first period): its
-    boot frame precedes every reply, so nothing the host set was lost and no capture or settle
-    may call it a reset; one after a reply is a reset and reaches them."""
+    boot frame precedes every reply, so nothing the host set was lost and a capture or settle
+    goes on; one after a reply is a reset and ends the capture."""
+    from host.board.capture import Capture
+
     port = FakePort()
     port.send(_BOOT)
     with _link(port) as lnk:
         time.sleep(0.1)
         lnk.request(p.T_PING)
-        assert lnk.boots == 1 and lnk.telemetry.empty()
         port.send(_BOOT)
         time.sleep(0.1)
-        assert lnk.boots == 2 and lnk.telemetry.get(timeout=1.0).ftype == p.T_BOOT
+        first, second = lnk.telemetry.get(timeout=1.0), lnk.telemetry.get(timeout=1.0)
+        assert lnk.boots == 2 and (first.at_open, second.at_open) == (True, False)
+        capture = Capture(lnk, None, 5000.0, ext=False)
+        assert capture._take(first) and capture.stop_reason == "completed"
+        assert not capture._take(second) and "reset" in capture.stop_reason
