@@ -191,6 +191,32 @@ def test_hung_control_loop_is_detected_and_the_watchdog_resets(tmp_path):
     assert kinds == ["boot", "hang", "watchdog", "boot"]
 
 
+def test_host_step_on_a_port_opened_before_the_first_period(tmp_path, monkeypatch):
+    """The host has the pty before the emulator's first period (in-process `host` right after
+    `start()` on a busy machine): the firmware's one boot frame reaches it, and host step's
+    settle and capture must take it for the start-up it is, not "the board reset"."""
+    from hosttools import run
+
+    from host.board import link as linkmod
+
+    sim = Emulator(seed=3, speed=4.0).open()
+    opened = linkmod.open_port
+
+    def open_then_start(*args, **kw):
+        ser = opened(*args, **kw)
+        sim.start()  # the first period comes after the host opened the port
+        return ser
+
+    monkeypatch.setattr(linkmod, "open_port", open_then_start)
+    try:
+        r = run("step", sim.port, "--rpm", "200", "--seconds", "0.5", "--settle-s", "0.1",
+                "-o", str(tmp_path / "step.csv"))
+    finally:
+        sim.close()
+    assert r.returncode == 0, r.stderr
+    assert [kind for _, kind, _ in sim.events] == ["boot"]
+
+
 def test_two_threads_closing_at_once_both_return_and_free_the_folder(tmp_path):
     """`tests/sil_safety.capture_with_loss` pulls the emulator away from a timer thread while
     its `finally` closes it too: the two closes must not both close one pty, process or lock
