@@ -31,6 +31,9 @@ class Frame(NamedTuple):
     seq: int
     payload: bytes
     rx_s: float  # host monotonic time of arrival
+    # a boot frame before the board's first reply on this link: the board starting up as the
+    # port opened (every command answered came after it), not a reset that lost what it held
+    at_open: bool = False
 
 
 # What MicroPython prints when its REPL takes the serial line (the banner when main.py returns,
@@ -91,7 +94,8 @@ class Link:
         self.telemetry: queue.Queue[Frame] = queue.Queue()
         self.keep_telemetry = False
         self.gone: str | None = None  # why the port stopped working, once it has
-        self.boots = 0  # boot frames seen since the link opened: each is a board reset
+        self.boots = 0  # boot frames seen since the link opened
+        self._answered = False  # a reply came: later boot frames are resets (Frame.at_open)
         self.late_replies = 0  # replies no request waited for (late or stale): dropped
         self.rx_bytes = 0
         self.repl = False  # the board printed MicroPython's REPL, and no frame since
@@ -341,6 +345,7 @@ class Link:
     def _on_frame(self, ftype: int, seq: int, payload: memoryview) -> None:
         self.repl = False  # a frame: the firmware runs (again)
         if ftype in (protocol.T_ACK, protocol.T_NAK):
+            self._answered = True
             with self._cond:
                 if self._expected(ftype, seq, payload):
                     self._reply = (ftype, bytes(payload))
@@ -350,7 +355,8 @@ class Link:
             return
         if ftype == protocol.T_BOOT:
             self.boots += 1
-            self.telemetry.put(Frame(ftype, seq, bytes(payload), time.monotonic()))
+            self.telemetry.put(Frame(ftype, seq, bytes(payload), time.monotonic(),
+                                     not self._answered))
         elif ftype in (protocol.T_TELEM, protocol.T_TELEM_EXT) and self.keep_telemetry:
             self.telemetry.put(Frame(ftype, seq, bytes(payload), time.monotonic()))
 
