@@ -92,7 +92,7 @@ def _fuzz() -> dict:
 def _reaction_times() -> dict:
     """The `[safety] name: value unit` lines tests/sil/test_failsafe_sil.py prints, and the
     silent-host reaction per mode (idle, speed, each test, relay, e-stop) gathered."""
-    from test_failsafe_sil import SILENT_MODES
+    from tests.sil.test_failsafe_sil import SILENT_MODES
 
     done = subprocess.run([sys.executable, "-m", "pytest", "-q", "-s", "-p", "no:cacheprovider",
                            "tests/sil/test_failsafe_sil.py"], cwd=ROOT, capture_output=True,
