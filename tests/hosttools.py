@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import io
 import os
+import signal
 import subprocess
 import sys
 from types import SimpleNamespace
@@ -18,6 +19,25 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 def host(*args: str, timeout: float = 30, stdin: str | None = None) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "host", *args], capture_output=True, text=True,
                           cwd=ROOT, timeout=timeout, input=stdin)
+
+
+@contextlib.contextmanager
+def sim(*args: str):
+    """`host sim ARGS` running as a user starts it; yields its pty, then ends it as Ctrl-C would
+    (killed if it does not end within 10 s)."""
+    proc = subprocess.Popen([sys.executable, "-m", "host", "sim", *args], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        port = proc.stdout.readline().strip()
+        assert port.startswith("/dev/"), proc.stderr.read()
+        yield port
+    finally:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.communicate(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.communicate()
 
 
 def run(*args: str) -> SimpleNamespace:

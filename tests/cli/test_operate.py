@@ -3,7 +3,6 @@ as a user types them, against the real firmware on the emulator's pty."""
 
 from __future__ import annotations
 
-import contextlib
 import json
 import os
 import signal
@@ -18,25 +17,13 @@ from host import faults
 from host.board import ports
 from host.cli.monitor import format_line
 from tests.hosttools import host, one_line_error, run
+from tests.hosttools import sim as host_sim
 
 ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 
-@contextlib.contextmanager
 def sim(*args: str):
-    proc = subprocess.Popen([sys.executable, "-m", "host", "sim", "--fresh", *args], cwd=ROOT,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        port = proc.stdout.readline().strip()
-        assert port.startswith("/dev/"), proc.stderr.read()
-        yield port
-    finally:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.communicate(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.communicate()
+    return host_sim("--fresh", *args)
 
 
 def last_line_error(r, *words: str) -> None:

@@ -4,12 +4,9 @@ unstable ones reverted by the board itself, and the model checks in front of bot
 from __future__ import annotations
 
 import json
-import signal
-import subprocess
-import sys
 
 import pytest
-from hosttools import ROOT, gains, host, one_line_error, paper_model
+from hosttools import gains, host, one_line_error, paper_model, sim
 
 from host.files import gainsfile, modelfile
 
@@ -28,19 +25,8 @@ def files(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def port():
-    sim = subprocess.Popen([sys.executable, "-m", "host", "sim", "--plant", "paper", "--fresh",
-                            "--speed", str(SPEED)], cwd=ROOT, stdout=subprocess.PIPE,
-                           stderr=subprocess.PIPE, text=True)
-    try:
-        path = sim.stdout.readline().strip()
-        assert path.startswith("/dev/"), sim.stderr.read()
+    with sim("--plant", "paper", "--fresh", "--speed", str(SPEED)) as path:
         yield path
-    finally:
-        sim.send_signal(signal.SIGINT)
-        try:
-            sim.communicate(timeout=10)
-        except subprocess.TimeoutExpired:
-            sim.kill()
 
 
 def _trial(port, files, name, *extra):

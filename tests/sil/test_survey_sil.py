@@ -5,12 +5,9 @@ and a speed the motor cannot hold are one `host:` line, the board left at rest."
 from __future__ import annotations
 
 import json
-import signal
-import subprocess
-import sys
 
 import pytest
-from hosttools import ROOT, host, one_line_error, run
+from hosttools import host, one_line_error, run, sim
 
 from hil_sim.motor import RPM_PER_RAD_S, Motor
 
@@ -19,20 +16,8 @@ SPEED = 4
 
 @pytest.fixture(scope="module")
 def port():
-    sim = subprocess.Popen([sys.executable, "-m", "host", "sim", "--fresh", "--speed",
-                            str(SPEED), "--plant", "bench", "--seed", "2"], cwd=ROOT,
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        path = sim.stdout.readline().strip()
-        assert path.startswith("/dev/"), sim.stderr.read()
+    with sim("--fresh", "--speed", str(SPEED), "--plant", "bench", "--seed", "2") as path:
         yield path
-    finally:
-        sim.send_signal(signal.SIGINT)
-        try:
-            sim.communicate(timeout=10)
-        except subprocess.TimeoutExpired:
-            sim.kill()
-            sim.communicate()
 
 
 def test_one_model_per_speed_each_the_motors_gain(port, tmp_path):
