@@ -184,10 +184,10 @@ def test_dashboard_errors_are_one_line(tmp_path):
         signal.signal(signal.SIGTERM, previous)
 
 
-@pytest.mark.xfail(strict=False, reason="at --speed 4 the board's 2 s comm timeout is 0.5 s of "
-                   "wall time: the dashboard process's first numba compile holds the GIL past "
-                   "it, its embedded serve's heartbeat stops and the board stops the trial "
-                   "(seen in the CI rehearsals, not yet fixed: issue 13's note)")
+@pytest.mark.xfail(strict=False, reason="failed in 2 of 5 CI rehearsals: the trial never reached "
+                   "its step (no trial.csv). Suspected: at --speed 4 the board's 2 s comm timeout "
+                   "is 0.5 s of wall time, and the dashboard process's first numba compile holds "
+                   "the GIL past it, stopping its embedded serve's heartbeat (issue 13)")
 def test_dashboard_trial_keeps_good_gains_and_refuses_unsafe_ones(tmp_path):
     """The page's trial button runs `host trial` on the loaded gains against the loaded model:
     on the emulator's paper plant (its exact G(s) is the model) good gains are kept and the
