@@ -12,7 +12,9 @@ Each period of ``period_us`` simulated microseconds (docs/sil.md has the timelin
 
 A control step's output therefore first shows in the speed it measures one period later: the
 one-period actuation delay of a sampled loop.  Simulated time runs as fast as it can
-(``speed=None``) or at ``speed`` times the wall clock (``realtime=True`` is ``speed=1``).  All
+(``speed=None``) or at ``speed`` times the wall clock (``realtime=True`` is ``speed=1``); a
+paced board's comm timeout is ``speed`` times the firmware's (`board_comm_timeout_ms`), so a
+host that heartbeats in wall time gets the wall time a real board gives it.  All
 randomness comes from ``seed``: with the same host bytes at the same simulated times, two runs
 send the host the same bytes.
 """
@@ -29,6 +31,7 @@ import threading
 import time
 
 from firmware.boards.sil import EDGES_MAX, RX_MAX
+from firmware.config import Config
 from hil_sim import board_folder
 from hil_sim.firmware_proc import FirmwareError, FirmwareProcess
 from hil_sim.motor import RoadLoad
@@ -39,6 +42,7 @@ from hil_sim.tail import TX_LOG_BYTES, ByteTail
 DUTY_U16_FULL = 65535  # duty_u16 as MicroPython's PWM reads it: 65535 is always on
 _LAG_RESET_S = 0.25  # further behind the wall clock than this: stop trying to catch up
 _PACE_SLICE_S = 0.002  # sleep when this far ahead of the wall clock
+_COMM_TIMEOUT_MAX_MS = 1_000_000  # ms_steps(ms, period) keeps ms * 1000 inside 2**30
 
 
 class Emulator:
@@ -54,7 +58,8 @@ class Emulator:
     board_dir : path or None
         The board folder (its flash); None is a fresh temporary one, removed at close.
     realtime, speed : bool, float or None
-        Pacing: simulated seconds per wall second (None: as fast as possible).
+        Pacing: simulated seconds per wall second (None: as fast as possible).  The board's
+        comm timeout follows it (`board_comm_timeout_ms`; `comm_timeout_ms` holds it).
     rate_hz : int
         The lockstep rate; the firmware's control rate must be equal (or a divisor).
     baud : int or None
@@ -91,7 +96,10 @@ class Emulator:
         self.board_dir = pathlib.Path(board_dir or self._tmp_dir).resolve()
         self._flash = (firmware_src or board_folder.FIRMWARE_SRC, main_py) if flash else None
         self._folder_lock = board_folder.FolderLock(self.board_dir)
-        self.fw = FirmwareProcess(self.board_dir, micropython, heapsize, reply_timeout_s)
+        self.comm_timeout_ms = board_comm_timeout_ms(self.speed)
+        self.fw = FirmwareProcess(self.board_dir, micropython, heapsize, reply_timeout_s,
+                                  None if self.comm_timeout_ms == Config.comm_timeout_ms
+                                  else self.comm_timeout_ms)
         self.rx_line = SerialLine(baud, seed=_derive(seed, "rx"))
         self.tx_line = SerialLine(baud, seed=_derive(seed, "tx"))
         self._edge_rng = random.Random(_derive(seed, "halls"))
@@ -450,6 +458,16 @@ class Emulator:
 
     def _event(self, kind: str, detail: str) -> None:
         self.events.append((self.t_s, kind, detail))
+
+
+def board_comm_timeout_ms(speed: float | None) -> int:
+    """The comm timeout (board ms) of a board emulated at ``speed``: the firmware's
+    `Config.comm_timeout_ms` of wall time, as a real board gives a real host, whose heartbeat
+    runs on the wall clock.  Unpaced (None), the firmware's own: a scripted host times its
+    frames in simulated time."""
+    if speed is None:
+        return Config.comm_timeout_ms
+    return max(1, min(_COMM_TIMEOUT_MAX_MS, round(Config.comm_timeout_ms * speed)))
 
 
 def _make_plant(plant, seed, options):

@@ -16,7 +16,7 @@ import subprocess
 import sys
 import tempfile
 
-from firmware.boards.sil import EDGES_MAX, RESET_CAUSE_ENV, RX_MAX
+from firmware.boards.sil import COMM_TIMEOUT_ENV, EDGES_MAX, RESET_CAUSE_ENV, RX_MAX
 
 _T_HEAD = struct.Struct("<cIBB")  # b"T", now_us, brake, n_edges
 _EDGE = struct.Struct("<IB")
@@ -55,13 +55,18 @@ class FirmwareProcess:
         MicroPython's ``-X heapsize`` (e.g. "256K"); None keeps the port's default (2 MB).
     reply_timeout_s : float
         Wall-clock time a D reply may take before the firmware counts as hung.
+    comm_timeout_ms : int or None
+        The board's comm timeout in board ms (`firmware.boards.sil.COMM_TIMEOUT_ENV`); None
+        keeps the firmware's `Config.comm_timeout_ms`.
     """
 
-    def __init__(self, board_dir, micropython=None, heapsize=None, reply_timeout_s=5.0):
+    def __init__(self, board_dir, micropython=None, heapsize=None, reply_timeout_s=5.0,
+                 comm_timeout_ms=None):
         self.board_dir = pathlib.Path(board_dir).resolve()
         self.micropython = micropython or find_micropython()
         self.heapsize = heapsize
         self.reply_timeout_s = reply_timeout_s
+        self.comm_timeout_ms = comm_timeout_ms
         self.boots = 0
         self._proc: subprocess.Popen | None = None
         self._stderr = None
@@ -84,8 +89,11 @@ class FirmwareProcess:
             args += ["-X", f"heapsize={self.heapsize}"]
         env = dict(os.environ, MICROPYPATH=f"{self.board_dir}{os.pathsep}.frozen")
         env.pop(RESET_CAUSE_ENV, None)
+        env.pop(COMM_TIMEOUT_ENV, None)
         if watchdog_reset:
             env[RESET_CAUSE_ENV] = "wdt"
+        if self.comm_timeout_ms is not None:
+            env[COMM_TIMEOUT_ENV] = str(self.comm_timeout_ms)
         self._stderr = tempfile.TemporaryFile()
         # its own session: a Ctrl-C at the terminal stops the emulator, which then quits the
         # firmware cleanly, instead of interrupting the firmware in the middle of a period

@@ -35,6 +35,10 @@ _MSG_Q = const(0x51)  # b"Q"
 # The emulator starts the interpreter with this set to "wdt" after its watchdog reset the
 # board, as machine.reset_cause() tells a real one.
 RESET_CAUSE_ENV = "EBIKE_SIL_RESET_CAUSE"
+# The emulator sets this to the board's comm timeout in board ms when it runs faster or slower
+# than the wall clock (docs/sil.md, "Speed and the comm timeout"): the host heartbeats in wall
+# time, so the board must wait as long in wall time as a real board does.
+COMM_TIMEOUT_ENV = "EBIKE_SIL_COMM_TIMEOUT_MS"
 _PROMPT = b"\r\n>>> "  # the REPL's prompt: what a host sees once the board left the protocol
 
 
@@ -63,6 +67,11 @@ class Board:
         self._tx_n = 0
         self.fs_root = os.getcwd()
         self.wdt_reset = 1 if os.getenv(RESET_CAUSE_ENV) == "wdt" else 0
+        comm_timeout_ms = os.getenv(COMM_TIMEOUT_ENV)
+        if comm_timeout_ms:  # before main.py imports the App, which reads Config's defaults
+            from firmware.config import Config
+
+            Config.comm_timeout_ms = int(comm_timeout_ms)
         self.now_us = 0  # the last T's time: the sil board's clock, for diagnostics
         self.overruns = 0  # control steps that came later than one period after their due time
         self.rx_dropped = 0  # host bytes lost because the receive buffer was full

@@ -28,7 +28,8 @@ _POLL_S = 0.1
 @click.option("--realtime", is_flag=True,
               help="Pace at exactly 1x the wall clock and warn when the emulator falls behind.")
 @click.option("--speed", type=click.FloatRange(0.01, 100.0), default=1.0, show_default=True,
-              help="Simulated seconds per wall second.  Host timeouts assume 1x.")
+              help="Simulated seconds per wall second.  The board's comm timeout is scaled "
+                   "with it (2 s of wall time at any speed); other host timeouts assume 1x.")
 @click.option("--seed", type=int, default=1, show_default=True, help="Seeds every random source.")
 @click.option("--board-dir", type=click.Path(file_okay=False), default=None,
               help="The board's flash folder (default: a persistent one in ~/.cache, so saved "

@@ -18,6 +18,7 @@ from firmware.config import Config, duty_limits_q27
 from firmware.fixedpoint import q27_to_u16
 from firmware.fixedpoint_host import gain_to_q23
 from host.board import link as linkmod
+from host.board import motion
 
 CFG = Config()
 PERIOD_S = 1.0 / CFG.rate_hz
@@ -147,24 +148,55 @@ SPEED = 6.0
 
 def test_the_real_host_link_heartbeat_holds_and_a_cut_ramps(tmp_path):
     """Through the pty with host.board.link: its pings keep a held setpoint alive; a cut cable
-    does not (simulated time at 6x the wall clock: pings every 1.5 s of board time)."""
+    does not (simulated time at 6x the wall clock: pings every 1.5 s of board time, and the
+    board's comm timeout is 6 x 2 s of board time, the 2 s of wall time a real board gives)."""
     from hil_sim.emulator import Emulator
 
     with Emulator(seed=2, speed=SPEED, record=True) as sim, \
             linkmod.Link(sim.port, timeout_s=0.5) as lnk:
+        timeout_s = motion.board_config(lnk)["comm_timeout_ms"] / 1000
         lnk.request(p.T_SET_SETPOINT, (round(HOLD_RPM * 16),))
-        time.sleep(0.75)  # 4.5 s of board time, two comm timeouts' worth
+        time.sleep(0.75)  # 4.5 s of board time
         faults_held = linkmod.status(lnk)["faults"]
         cut_s = sim.t_s
         sim.link_cut(True)
-        sim.wait_until(cut_s + 8.0)
+        sim.wait_until(cut_s + timeout_s + HOLD_RPM / CFG.comm_ramp_rpm_per_s + 3.0)
+    assert timeout_s == SPEED * CFG.comm_timeout_ms / 1000
     assert not faults_held & p.FAULT_COMM_TIMEOUT
     assert min(d for t, _, d in sim.trace if 1.0 < t < cut_s) > 0  # held all along
     stopped = first(sim.trace, lambda e: e[2] == 0, cut_s)
-    ramp_s = CFG.comm_timeout_ms / 1000 + HOLD_RPM / CFG.comm_ramp_rpm_per_s
+    ramp_s = timeout_s + HOLD_RPM / CFG.comm_ramp_rpm_per_s
     heartbeat_s = SPEED * 0.25  # in board time
     report("real host link cut -> duty 0", stopped[0] - cut_s, "s")
     assert ramp_s - heartbeat_s < stopped[0] - cut_s < ramp_s + 3.0
+
+
+@pytest.mark.parametrize("speed", [4.0, 8.0])
+def test_a_paced_board_waits_the_comm_timeout_in_wall_time(speed):
+    """The host heartbeats on the wall clock; the emulated board runs at ``speed`` x wall.  A
+    host silent for half the comm timeout of *wall* time (a stalled process) keeps its held
+    setpoint at any speed; one that stays silent is stopped by the real firmware's failsafe,
+    the comm timeout of wall time after the last frame heard, then the ramp."""
+    from hil_sim.emulator import Emulator
+
+    wall_timeout_s = CFG.comm_timeout_ms / 1000
+    with Emulator(seed=2, speed=speed, record=True) as sim, \
+            linkmod.Link(sim.port, timeout_s=0.5, heartbeat_s=None) as lnk:
+        lnk.request(p.T_SET_SETPOINT, (round(HOLD_RPM * 16),))
+        time.sleep(wall_timeout_s / 2)  # silent: speed x 1 s of board time
+        faults_stalled = linkmod.status(lnk)["faults"]
+        stalled_s = sim.t_s
+        before_s = sim.t_s
+        lnk.request(p.T_PING)  # the last frame the board hears
+        after_s = sim.t_s
+        board_timeout_s = speed * wall_timeout_s
+        ramp_s = HOLD_RPM / CFG.comm_ramp_rpm_per_s
+        sim.wait_until(after_s + board_timeout_s + ramp_s + 1.0, timeout_s=30)
+    assert not faults_stalled & p.FAULT_COMM_TIMEOUT
+    assert min(d for t, _, d in sim.trace if 1.0 < t < stalled_s) > 0  # held through it
+    stopped = first(sim.trace, lambda e: e[2] == 0, after_s)
+    report(f"{speed:g}x: last frame -> duty 0", stopped[0] - after_s, "board s")
+    assert before_s + board_timeout_s < stopped[0] <= after_s + board_timeout_s + ramp_s + 0.5
 
 
 @pytest.mark.parametrize("level", [0, 1])

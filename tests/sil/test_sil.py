@@ -87,8 +87,9 @@ def test_a_crash_is_reported_with_its_traceback(fw):
 
 
 def test_a_hung_firmware_times_out(tmp_path):
-    with FirmwareProcess(flash_test_app(tmp_path / "b"), reply_timeout_s=0.3) as proc:
-        proc.exchange(PERIOD_US, 0, [], b"")
+    with FirmwareProcess(flash_test_app(tmp_path / "b")) as proc:
+        proc.exchange(PERIOD_US, 0, [], b"")  # the boot compiles: under load, past 0.3 s
+        proc.reply_timeout_s = 0.3
         with pytest.raises(FirmwareError, match="no D reply"):
             proc.exchange(2 * PERIOD_US, 0, [], b"l")  # loops forever in service
 
