@@ -31,7 +31,7 @@ from host.files.modelfile import Model
 from host.tuning import engine, loopconfig
 from host.tuning.limits import margin_problems
 
-REFRESH_MS = 50  # 20 Hz page updates; every row goes to the page, none is skipped
+REFRESH_MS = 40  # 25 Hz: >= 20 page updates/s with jitter; every row goes, none skipped
 STATUS_MS = 1000
 KEEP_ROWS = 20_000  # rows a page may catch up on (100 s at 200 frames/s)
 COLUMNS = ("t", "seq", "sp", "rpm", "duty", "p", "i", "d", "rx_ms")
