@@ -118,4 +118,5 @@ def run() -> dict:
             "latency_max_ms": round(lat[-1], 1) if lat else float("nan"),
             "dashboard_cpu_percent": round(100 * cpu_dash / elapsed, 1),
             "browser_cpu_percent": round(100 * cpu_br / elapsed, 1),
-            "dashboard_frames_lost": int(lost) if lost.isdigit() else lost}
+            "dashboard_frames_lost": int(lost) if lost.isdigit() else lost,
+            "load_average_1min": round(os.getloadavg()[0], 2)}

@@ -1,5 +1,6 @@
-"""The figures docs/safety.md quotes are bench/results.json's: a `make bench` that changes one
-fails here until the page says the new number (docs take numbers from the bench, not by hand)."""
+"""The figures docs/safety.md and docs/dashboard.md quote are bench/results.json's: a `make
+bench` that changes one fails here until the page says the new number (docs take numbers from the
+bench, not by hand)."""
 
 from __future__ import annotations
 
@@ -62,3 +63,24 @@ def test_docs_safety_quotes_the_bench(quote, path, fmt):
     value = _value(path)
     text = quote.format(_group(value) if fmt == "group" else fmt.format(value))
     assert text in SAFETY, f"docs/safety.md should say {text!r} (bench/results.json {path})"
+
+
+DASHBOARD = (ROOT / "docs" / "dashboard.md").read_text()
+_LIVE = ("live",)
+# docs/dashboard.md's `python -m bench live` figures, the same way
+LIVE_QUOTES = [
+    ("**{} page updates/s**", _LIVE + ("page_updates_per_s",), "{:g}"),
+    ("latency **p50 {} ms**", _LIVE + ("latency_p50_ms",), "{:.0f}"),
+    ("**p95 {} ms**", _LIVE + ("latency_p95_ms",), "{:.0f}"),
+    ("max\n{} ms", _LIVE + ("latency_max_ms",), "{:.0f}"),
+    ("dashboard **{} %** of a core", _LIVE + ("dashboard_cpu_percent",), "{:.0f}"),
+    ("Chromium {} %", _LIVE + ("browser_cpu_percent",), "{:.0f}"),
+    ("**{} frames lost**", _LIVE + ("dashboard_frames_lost",), "{}"),
+    ("at load average\n{}.", _LIVE + ("load_average_1min",), "{:.1f}"),
+]
+
+
+@pytest.mark.parametrize("quote, path, fmt", LIVE_QUOTES, ids=[q[1][-1] for q in LIVE_QUOTES])
+def test_docs_dashboard_quotes_the_bench(quote, path, fmt):
+    text = quote.format(fmt.format(_value(path)))
+    assert text in DASHBOARD, f"docs/dashboard.md should say {text!r} (bench/results.json {path})"
