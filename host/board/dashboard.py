@@ -7,6 +7,9 @@ commands do (`host.board.motion`, `capture.record` for a recording, `host backup
 `make_document` builds one browser page: plots fed by a streaming ColumnDataSource every
 `REFRESH_MS`, the status panel, the controls.  Bokeh serves its own JavaScript from the
 installed package (no CDN), so the page works offline.
+
+The tuner's predictions run in a `Predictor` process, not here: this process owns the board's
+port (its embedded `host serve`) and its heartbeats, which a numba compile must not starve.
 """
 
 from __future__ import annotations
@@ -14,8 +17,11 @@ from __future__ import annotations
 import collections
 import contextlib
 import math
+import multiprocessing
+import signal
 import threading
 import time
+from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
@@ -54,6 +60,33 @@ def predict(model: Model, gains: Gains, from_rpm: float, to_rpm: float,
     return ev.run.t_s, ev.run.rpm[:, 0]
 
 
+class Predictor:
+    """`predict` and `trial.predict` in one worker process of their own (spawned: nothing of
+    this process, its port and threads included, goes with it), which keeps numba's compiled
+    loop warm between calls.  `warm` starts the worker and compiles (or loads from numba's
+    cache) the loop for these model and gains, before a step or trial needs it."""
+
+    def __init__(self):
+        self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
+                                         initializer=signal.signal,
+                                         initargs=(signal.SIGINT, signal.SIG_IGN))
+
+    def warm(self, model: Model, gains: Gains):
+        return self._pool.submit(predict, model, gains, 0.0, 1.0, 0.1)
+
+    def step(self, model: Model, gains: Gains, from_rpm: float, to_rpm: float,
+             seconds: float) -> tuple[np.ndarray, np.ndarray]:
+        return self._pool.submit(predict, model, gains, from_rpm, to_rpm, seconds).result()
+
+    def trial(self, model: Model, gains: Gains, q23: tuple[int, int, int], from_rpm: float,
+              to_rpm: float, seconds: float) -> tuple[dict, dict]:
+        return self._pool.submit(trial.predict, model, gains, q23, from_rpm, to_rpm,
+                                 seconds).result()
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=False, cancel_futures=True)
+
+
 class Session:
     """The dashboard's link to the board (through `host serve`'s URL) and its actions.
 
@@ -66,6 +99,7 @@ class Session:
         self.url = url
         self.extended = extended
         self.model, self.gains = model, gains
+        self.predictor = Predictor() if model is not None and gains is not None else None
         self.prediction: tuple[list[float], list[float]] | None = None
         self.prediction_error: str | None = None
         self.link = linkmod.Link(url)
@@ -74,6 +108,8 @@ class Session:
             self.config = motion.board_config(self.link)
         except HostError:
             self.link.close()
+            if self.predictor is not None:
+                self.predictor.close()
             raise
         self._rows: collections.deque = collections.deque(maxlen=KEEP_ROWS)
         self._count = 0  # rows ever taken: a page asks for those after its own count
@@ -90,14 +126,12 @@ class Session:
         self._reader = threading.Thread(target=self._read, name="dashboard telemetry",
                                         daemon=True)
         self._reader.start()
-        if model is not None and gains is not None:  # compile the loop before the first step
-            threading.Thread(target=self._warm, args=(model, gains), name="dashboard warm-up",
-                             daemon=True).start()
+        if self.predictor is not None:  # compile the loop before the first step
+            self.predictor.warm(model, gains).add_done_callback(self._warmed)
 
-    def _warm(self, model: Model, gains: Gains) -> None:
-        try:
-            predict(model, gains, 0.0, 1.0, 0.1)
-        except HostError as exc:
+    def _warmed(self, done) -> None:
+        exc = done.exception() if not done.cancelled() else None
+        if isinstance(exc, HostError):
             self.prediction_error = f"steps will not be predicted: {exc}"
 
     def _read(self) -> None:
@@ -148,15 +182,15 @@ class Session:
         if amp == 0:
             raise HostError(f"step to {rpm:g} rpm: the setpoint is {base:g} rpm already")
         self.link.request(protocol.T_STEP, (1, amp, round(seconds * 1000)))
-        if self.model is None or self.gains is None:
+        if self.model is None or self.gains is None or self.predictor is None:
             return f"step {base:g} -> {rpm:g} rpm for {seconds:g} s"
         now = self.latest()  # the board steps at its next period
         t0 = now.t_s if now is not None else 0.0
-        model, gains = self.model, self.gains
+        model, gains, predictor = self.model, self.gains, self.predictor
 
-        def draw() -> None:  # off the page's event loop: the first may compile the loop
+        def draw() -> None:  # off the page's event loop: it waits for the predictor
             try:
-                t, w = predict(model, gains, base, rpm, seconds)
+                t, w = predictor.step(model, gains, base, rpm, seconds)
             except HostError as exc:
                 self.prediction_error = str(exc)
                 return
@@ -222,7 +256,7 @@ class Session:
         checks them (the page has no --force), then run under the board's supervisor, the
         step's run log in ``path``; the wheel is at rest after it.  `trial_outcome` says how
         it ended, a refusal included."""
-        if self.model is None or self.gains is None:
+        if self.model is None or self.gains is None or self.predictor is None:
             raise HostError("a trial needs the gains and the model they were tuned on: start "
                             "the dashboard with --model and --gains")
         if self.trial_running():
@@ -239,12 +273,12 @@ class Session:
         motion.refuse_if_blocked(self.link)
         name, q23 = gainsfile.choose(self.gains, None)
         self.trial_outcome = None
+        model, gains, predictor = self.model, self.gains, self.predictor
 
         def run() -> None:
             try:
-                try:  # off the page's event loop: the prediction may compile the loop first
-                    margins, predicted = trial.predict(self.model, self.gains, q23, r0, r1,
-                                                       seconds)
+                try:  # off the page's event loop: it waits for the predictor
+                    margins, predicted = predictor.trial(model, gains, q23, r0, r1, seconds)
                 except ValueError as exc:
                     raise HostError(f"cannot predict the trial on the model: {exc}") from exc
                 problems = margin_problems(margins)
@@ -295,6 +329,8 @@ class Session:
         with contextlib.suppress(HostError):
             self.link.request(protocol.T_STREAM, (protocol.STREAM_OFF, 1))
         self.link.close()
+        if self.predictor is not None:
+            self.predictor.close()
 
 
 def _trial_line(name: str, result: dict) -> str:

@@ -184,10 +184,45 @@ def test_dashboard_errors_are_one_line(tmp_path):
         signal.signal(signal.SIGTERM, previous)
 
 
-@pytest.mark.xfail(strict=False, reason="failed in 2 of 5 CI rehearsals: the trial never reached "
-                   "its step (no trial.csv). Suspected: at --speed 4 the board's 2 s comm timeout "
-                   "is 0.5 s of wall time, and the dashboard process's first numba compile holds "
-                   "the GIL past it, stopping its embedded serve's heartbeat (issue 13)")
+# In a fresh interpreter, as `host dashboard` runs: the Predictor's step and trial, then how
+# many numba functions this process compiled or loaded (none: the worker did it all).
+_OWNER = """
+import gc, json
+import numba
+from host.board import dashboard
+from tests.hosttools import gains, paper_model
+p = dashboard.Predictor()
+try:
+    p.warm(paper_model(), gains()).result()
+    t, w = p.step(paper_model(), gains(), 200.0, 210.0, 1.0)
+    margins, figures = p.trial(paper_model(), gains(), (20000, 90000, 300), 200.0, 210.0, 1.0)
+finally:
+    p.close()
+kernels = [o for o in gc.get_objects() if isinstance(o, numba.core.dispatcher.Dispatcher)]
+print(json.dumps({"kernels": len(kernels), "compiled": sum(bool(k.signatures) for k in kernels),
+                  "rpm": w.tolist(), "itae": figures["itae"]}))
+"""
+
+
+def test_the_predictions_compile_nothing_in_the_process_that_owns_the_port():
+    """The dashboard's process serves the board (its heartbeats keep the motor's comm timeout
+    fed): the tuner's loop is compiled and run in the Predictor's worker, never in it."""
+    import subprocess
+    import sys
+
+    from host.board import trial
+
+    done = subprocess.run([sys.executable, "-c", _OWNER], cwd=ROOT, capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    out = json.loads(done.stdout)
+    assert out["kernels"] > 0 and out["compiled"] == 0, out
+    _, expect = dashboard.predict(paper_model(), gains(), 200.0, 210.0, 1.0)
+    assert out["rpm"] == pytest.approx(list(expect), abs=0)
+    _, figures = trial.predict(paper_model(), gains(), (20000, 90000, 300), 200.0, 210.0, 1.0)
+    assert out["itae"] == figures["itae"]
+
+
 def test_dashboard_trial_keeps_good_gains_and_refuses_unsafe_ones(tmp_path):
     """The page's trial button runs `host trial` on the loaded gains against the loaded model:
     on the emulator's paper plant (its exact G(s) is the model) good gains are kept and the
