@@ -94,12 +94,12 @@ def test_ctrl_c_keeps_a_complete_file(tmp_path):
     with Peer(rate_hz=800) as peer:
         proc = subprocess.Popen([sys.executable, "-m", "host", "capture", peer.path, "-o", out],
                                 cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        deadline = time.monotonic() + 10
+        deadline = time.monotonic() + 30  # its start-up: seconds on a loaded machine
         while time.monotonic() < deadline and peer.stream_mode == 0:
             time.sleep(0.02)
         time.sleep(0.3)
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=10)
+        _, err = proc.communicate(timeout=30)
         assert peer.stream_mode == 0  # the host turned the stream off on the way out
     assert proc.returncode == 0, err  # no --seconds: Ctrl-C is the normal end
     run = read_run(out)

@@ -235,9 +235,12 @@ def test_ctrl_c_in_a_timed_run_exits_130_and_marks_the_log(tmp_path):
         proc = subprocess.Popen([sys.executable, "-m", "host", "capture", peer.path,
                                  "--seconds", "20", "-o", str(out)], cwd=ROOT,
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        time.sleep(2.5)
+        deadline = time.monotonic() + 30  # its start-up: seconds on a loaded machine
+        while time.monotonic() < deadline and peer.stream_mode == 0:
+            time.sleep(0.02)
+        time.sleep(1.0)
         proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=20)
+        _, err = proc.communicate(timeout=30)
     assert proc.returncode == 130, err  # it used to exit 0: click returned the status unseen
     run = read_run(out)
     assert run.meta["stop_reason"] == "interrupted (Ctrl-C)" and len(run) > 100

@@ -20,8 +20,10 @@ pytestmark = pytest.mark.timeout(600)
 def demo(tmp_path_factory):
     out = tmp_path_factory.mktemp("demo")
     # `make demo` as it runs: ~90 s alone
-    proc = subprocess.run([sys.executable, "-m", "host.demo", "--plant", "bench", "--out",
-                           str(out)], capture_output=True, text=True, timeout=540)
+    # at 8x (the demo's default is 4x): the board's comm timeout is 2 s of wall time at any
+    # speed, so only the host's own work is left to the wall clock
+    proc = subprocess.run([sys.executable, "-m", "host.demo", "--plant", "bench", "--speed", "8",
+                           "--out", str(out)], capture_output=True, text=True, timeout=540)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return out, proc.stdout
 

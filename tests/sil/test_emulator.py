@@ -299,7 +299,7 @@ def test_host_sim_prints_the_port_first_and_stops_on_sigint(tmp_path):
             assert port.read_until(b"ABC1") in (b"ABC1", b"B\xffABC1")
         time.sleep(0.3)
         proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=10)
+        out, err = proc.communicate(timeout=30)  # a guard: a loaded machine takes seconds
     finally:
         if proc.poll() is None:
             proc.kill()
@@ -418,7 +418,7 @@ def test_host_capture_against_host_sim(tmp_path):
                                   "--seconds", "1.5", "-o", str(run_csv), "--json"],
                                  cwd=REPO, capture_output=True, text=True, timeout=30)
         sim.send_signal(signal.SIGINT)
-        _, sim_err = sim.communicate(timeout=10)
+        _, sim_err = sim.communicate(timeout=30)  # a guard: a loaded machine takes seconds
     finally:
         if sim.poll() is None:
             sim.kill()

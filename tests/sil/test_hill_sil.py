@@ -27,7 +27,10 @@ from host.files import gainsfile, modelfile
 from host.files.runlog import read_run
 from host.tuning import discrete, engine, loopconfig
 
-SPEED = 2  # simulated seconds per wall second (the emulator keeps it on a loaded machine)
+SPEED = 8  # simulated seconds per wall second (the comm timeout is 2 s of wall time at any)
+# The grade step's time is fixed on the emulator's clock before the host commands start: at
+# 4x their start-up on a loaded machine leaves the wheel time to reach R0 and settle first.
+GRADE_SPEED = 4
 R0, R1, HILL = 150.0, 160.0, -0.05
 FAST_Q23 = (2543631, 22045682, 21)  # `host tune` ride set for this model (kp 0.303, ki 2.63)
 GENTLE_Q23 = (83886, 167772, 0)  # kp 0.01, ki 0.02: a hill that dips 1.7 rpm
@@ -63,9 +66,9 @@ def files(tmp_path_factory):
     return out
 
 
-def _sim(*extra: str) -> tuple[subprocess.Popen, str]:
+def _sim(*extra: str, speed: float = SPEED) -> tuple[subprocess.Popen, str]:
     sim = subprocess.Popen([sys.executable, "-m", "host", "sim", "--plant", "road", "--fresh",
-                            "--speed", str(SPEED), *extra], cwd=ROOT, stdout=subprocess.PIPE,
+                            "--speed", str(speed), *extra], cwd=ROOT, stdout=subprocess.PIPE,
                            stderr=subprocess.PIPE, text=True)
     port = sim.stdout.readline().strip()
     assert port.startswith("/dev/"), sim.stderr.read()
@@ -136,7 +139,8 @@ def test_a_grade_step_on_the_emulated_road_is_the_hill_it_is_worth(files):
     the speed's deviation is the tuner's prediction for the duty load the grade is worth."""
     _, _, grade_duty = _road_physics()
     t_grade_s = 80.0  # of simulated time: the wheel at R0 (from rest at ~10 rpm/s) and steady
-    sim, port = _sim("--grade-step-at", str(t_grade_s), "--grade-percent", str(GRADE_PERCENT))
+    sim, port = _sim("--grade-step-at", str(t_grade_s), "--grade-percent", str(GRADE_PERCENT),
+                     speed=GRADE_SPEED)
     serve = hold = rec = None
     events = ""
     try:
@@ -154,9 +158,9 @@ def test_a_grade_step_on_the_emulated_road_is_the_hill_it_is_worth(files):
         hold = subprocess.Popen([sys.executable, "-m", "host", "setpoint", url, str(R0)],
                                 cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
         events = _wait_for(sim, "grade: ", 240.0)  # the emulator's own clock says when
-        time.sleep(4.0 / SPEED * 2)  # and 4 s of board time after it, at half speed or better
+        time.sleep(4.0 / GRADE_SPEED * 2)  # and 4 s of board time after it, at half speed
         rec.send_signal(signal.SIGINT)  # Ctrl-C ends an open-ended capture normally
-        _, err = rec.communicate(timeout=30)
+        _, err = rec.communicate(timeout=60)
         assert rec.returncode == 0, err
     finally:
         for proc in (rec, hold, serve):

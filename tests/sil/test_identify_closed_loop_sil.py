@@ -7,6 +7,7 @@ the board at rest."""
 from __future__ import annotations
 
 import json
+import queue
 import signal
 import subprocess
 import sys
@@ -15,10 +16,16 @@ import time
 import pytest
 from hosttools import ROOT, host
 
+from firmware import protocol_host as protocol
+from firmware.config import Config
 from hil_sim.motor import RPM_PER_RAD_S, Motor
+from host.board import link as linkmod
 from host.files.runlog import read_run
 
-SPEED = 4  # the host's 0.25 s heartbeat must land well inside the 2 s comm timeout
+# Simulated seconds per wall second: the board's comm timeout is 2 s of wall time at any
+# speed (hil_sim.emulator.board_comm_timeout_ms), and the host keeps up with 8x.
+SPEED = 8
+COMM_TIMEOUT_WALL_S = Config.comm_timeout_ms / 1000
 R0, A = 150.0, 20.0
 
 
@@ -108,7 +115,7 @@ def test_a_host_killed_mid_excitation_leaves_the_board_at_rest(bench, tmp_path):
     proc.communicate()
     log = read_run(tmp_path / "killed.csv")
     assert log.duty.max() > 0.2 and set(log.setpoint_rpm) - {R0}  # it was exciting
-    time.sleep(2.5 * 2 / SPEED + 1)  # past the 2 s comm timeout (board time)
+    _wait_for_setpoint_0(port, 30 * COMM_TIMEOUT_WALL_S)
     st = host("status", port, "--json")
     assert st.returncode == 0, st.stderr
     status = json.loads(st.stdout)
@@ -117,6 +124,27 @@ def test_a_host_killed_mid_excitation_leaves_the_board_at_rest(bench, tmp_path):
     assert cap.returncode == 0, cap.stderr
     after = read_run(tmp_path / "after.csv")
     assert after.duty.max() == 0 and after.setpoint_rpm.max() == 0
+
+
+def _wait_for_setpoint_0(port: str, timeout_s: float) -> None:
+    """Listen on the pty without a word to the board (a Link would ping it alive) until its
+    telemetry says setpoint 0: its comm timeout ended the test.  An emulator that falls behind
+    the wall clock on a loaded machine takes longer than the 2 s of wall time; never less."""
+    lnk = linkmod.Link(port, heartbeat_s=None)
+    lnk.keep_telemetry = True
+    deadline = time.monotonic() + timeout_s
+    try:
+        while time.monotonic() < deadline:
+            try:
+                f = lnk.telemetry.get(timeout=0.5)
+            except queue.Empty:
+                continue
+            if (f.ftype in (protocol.T_TELEM, protocol.T_TELEM_EXT)
+                    and protocol.unpack("<HhhH", f.payload)[1] == 0):
+                return
+    finally:
+        lnk.close()
+    raise AssertionError(f"the board's setpoint was not 0 within {timeout_s} s of silence")
 
 
 def test_on_the_road_slow_bits_find_the_true_gain(tmp_path):

@@ -16,9 +16,9 @@ from hosttools import ROOT, host
 from hil_sim.motor import RPM_PER_RAD_S, Motor
 from host.files.runlog import read_run
 
-# Simulated seconds per wall second.  The host's heartbeat (every 0.25 s of wall time) must
-# reach the board well inside its 2 s comm timeout (board time): 4x gives 1 s.
-SPEED = 4
+# Simulated seconds per wall second: the board's comm timeout is 2 s of wall time at any
+# speed (hil_sim.emulator.board_comm_timeout_ms), and the host keeps up with 8x.
+SPEED = 8
 
 
 def _sim(*args: str) -> subprocess.Popen:

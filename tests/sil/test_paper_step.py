@@ -31,7 +31,7 @@ from hil_sim import plants
 from host.files import gainsfile
 from host.tuning import discrete, engine, loopconfig
 
-SPEED = 4  # simulated seconds per wall second (the host's heartbeat allows ~6)
+SPEED = 8  # simulated seconds per wall second (the comm timeout is 2 s of wall time at any)
 # firefly gains tuned by `make demo PLANT=paper` for its 200 -> 210 rpm step (q23)
 KP_Q23, KI_Q23, KD_Q23 = 244409, 114790, 41133
 R0, R1, SECONDS = 200.0, 210.0, 2.0

@@ -11,7 +11,7 @@ from hosttools import host, one_line_error, run, sim
 
 from hil_sim.motor import RPM_PER_RAD_S, Motor
 
-SPEED = 4
+SPEED = 8  # the board's comm timeout is 2 s of wall time at any speed
 
 
 @pytest.fixture(scope="module")
