@@ -51,12 +51,10 @@ lint: $(STAMP) $(STUBS)
 
 # Lint and pytest both run, so one pass reports every problem; non-zero if either failed.
 # pytest in TEST_WORKERS processes (pytest-xdist; auto: one per CPU, 0: this process only).
-# One process by default: docs/testing.md says why (the sped-up emulator tests and the host's
-# heartbeat under two workers' load).
 # loadfile keeps each file in one worker: a module's emulator session or browser starts once,
 # each firmware module runs once per MicroPython. docs/testing.md has why and the timings.
-TEST_WORKERS ?= 0
-XDIST := -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
+TEST_WORKERS ?= auto
+XDIST := -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder --durations=15
 test: setup
 	@status=0; \
 	$(MAKE) --no-print-directory lint || status=1; \
