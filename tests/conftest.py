@@ -4,8 +4,11 @@ Tests import with ``--import-mode=importlib`` (pyproject.toml), so a host test a
 test may share a basename (tests/cli/test_excite.py, tests/firmware/test_excite.py). The folders
 tests import from go on sys.path here, explicitly: the repository root (``tests.peer``),
 tests/ (``silhelp``), tests/firmware (``heap``, as MicroPython sees it) and tests/mp (the plugin).
+A suite started with SIGINT ignored gets its default back, so that Ctrl-C reaches the commands
+the tests start.
 """
 
+import signal
 import sys
 from pathlib import Path
 
@@ -15,6 +18,12 @@ for _dir in (HERE.parent, HERE, HERE / "firmware", HERE / "mp"):
         sys.path.insert(0, str(_dir))
 
 pytest_plugins = ["mpplugin"]
+
+# The tests end `host` commands with SIGINT, as a user's Ctrl-C.  A suite started with SIGINT
+# ignored (`nohup make test &`, a background job of a script) would hand that to every command
+# it starts, and they would ignore it: give this process, and so its children, the default.
+if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 # The files that take longest (docs/testing.md, "Measured"), by basename (a test file's folder

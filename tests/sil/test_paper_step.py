@@ -31,7 +31,9 @@ from hil_sim import plants
 from host.files import gainsfile
 from host.tuning import discrete, engine, loopconfig
 
-SPEED = 8  # simulated seconds per wall second (the comm timeout is 2 s of wall time at any)
+# Simulated seconds per wall second.  Not 8x: once, at 8x on a loaded machine, a step started
+# 2 quanta off R0 (the paper plant's lightly damped poles); 4x has not.
+SPEED = 4
 # firefly gains tuned by `make demo PLANT=paper` for its 200 -> 210 rpm step (q23)
 KP_Q23, KI_Q23, KD_Q23 = 244409, 114790, 41133
 R0, R1, SECONDS = 200.0, 210.0, 2.0
