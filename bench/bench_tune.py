@@ -1,15 +1,19 @@
 """`host tune`'s search against scipy DE over 40 seeds, and the paper's single run.
 
 * reliability (`_reliability`): on every plant of PLANTS, seeds 0-39, `host tune`'s search
-  (``firefly.Settings()``: three Table 1 swarms and a CMA-ES polish) on `engine.Problem`'s
-  default objective, against scipy's differential_evolution given the same evaluation budget
-  and against the paper's single run (``Settings.table1()``): median and 90th percentile of
-  the best cost, same-seed wins, time per search.  The settings were chosen on TUNING_PLANTS
-  and TUNING_SEEDS, which are not reported here;
-* timing (`_timing`): the default search and one Table 1 run (50 fireflies x (50 + 1)
-  generations = 2 550 evaluations) on the motor K/((0.5 s + 1)(0.05 s + 1)), K = 400
-  rpm/duty, 200 rpm step, on the board's loop, numba-compiled, warm, timed alternately
-  (median of several runs, wall and CPU: the machine is shared), the first call apart;
+  (``firefly.Settings()``: three small swarms, then differential evolution from their
+  fireflies) on `engine.Problem`'s default objective, against scipy's differential_evolution
+  given the same evaluation budget and against the paper's single run
+  (``Settings.table1()``): median and 90th percentile of the best cost, same-seed wins,
+  evaluations, time per search.  The settings were chosen on TUNING_PLANTS and TUNING_SEEDS,
+  which are not reported here; `docs_table` is docs/tuning.md's table of them
+  (``python -m bench.bench_tune docs`` writes it there from bench/results.json);
+* timing (`_timing`): `host tune`'s own search (`ride_problem`, `engine.search`: the ride
+  objective, as `host tune MODEL.json` runs it), the default search and one Table 1 run
+  (50 fireflies x (50 + 1) generations = 2 550 evaluations) on the motor
+  K/((0.5 s + 1)(0.05 s + 1)), K = 400 rpm/duty, 200 rpm step, on the board's loop,
+  numba-compiled, warm, timed alternately (median of several runs, wall and CPU: the machine
+  is shared), the first call apart;
 * (a) the same closed loop and step figures candidate by candidate as plain Python: the
   reference driver `kernels.loop` run without numba (`closedloop.simulate(...,
   compiled=False)`; the compiled run's `kernels.lockstep` runs the same step functions
@@ -18,7 +22,7 @@
 * (b) python-control's step_response per candidate for the ideal continuous PID;
 * the paper's configuration (`_quality`): best cost at 2 550 evaluations, median over 5
   seeds, on the motor and the paper's plant (output read as 100 rpm per unit, so that rpm_q4
-  resolves it): Table 1 (and with ``fa_ndim.m``'s moves, ``Settings(reference=True)``, alpha
+  resolves it): Table 1 (and with ``fa_ndim.m``'s moves, ``table1(reference=True)``, alpha
   damped to 0.1) against scipy's differential_evolution, NiaPy's FireflyAlgorithm and mealpy's
   OriginalFFA (from /tmp/bench-opt when installed there: ``pip install --target
   /tmp/bench-opt niapy mealpy``; never package dependencies), all on the same normalised
@@ -27,6 +31,8 @@
 
 from __future__ import annotations
 
+import json
+import pathlib
 import statistics
 import sys
 import time
@@ -93,6 +99,25 @@ def _problem(plant: Plant = PLANTS["motor"]) -> engine.Problem:
     config = loopconfig.LoopConfig(delay_samples=plant.delay_samples)
     discrete_plant = discrete.discretise(plant.num, plant.den, config.rate_hz)
     return engine.Problem(discrete_plant, config, setpoint_rpm=plant.setpoint_rpm)
+
+
+def ride_problem(plant: Plant = PLANTS["motor"]) -> engine.Problem:
+    """The problem `host tune MODEL.json` searches by default for ``plant`` (the ride at half
+    the speed at full duty, the hall estimator's noise, the SIMC/AMIGO reference), built as
+    `host.cli.tune` builds it: its dead time the plant's delay beyond the loop's one period."""
+    from firmware.config import Config
+    from host.tuning import choice
+    from host.tuning import plant as tplant
+
+    model = tplant.Model(np.asarray(plant.num, float), np.asarray(plant.den, float), "bench",
+                         dead_time_s=(plant.delay_samples - 1) / Config.rate_hz)
+    config = loopconfig.LoopConfig()
+    ride = tplant.ride(model, -0.05, None, Config.pole_pairs, Config.hall_n_avg, 20.0, None)
+    problem = tplant.problem(model, "ride", None, 10.0, config, 10.0, None,
+                             engine.Limits().max_ms, ride, plant.delay_samples - 1)
+    rules = {k: engine.evaluate(problem, [g], full=True)
+             for k, g in choice.baseline_gains(problem, model).items()}
+    return choice.with_reference(problem, rules)
 
 
 def _plain_python_s(problem: engine.Problem, q23: np.ndarray) -> float:
@@ -190,7 +215,7 @@ def _quality(tag: str, problem: engine.Problem) -> dict:
     budget, 5 seeds."""
     bounds = engine.default_bounds(problem)
     table1 = firefly.Settings.table1()
-    reference = firefly.Settings(reference=True, alpha_final_fraction=0.1)
+    reference = firefly.Settings.table1(reference=True, alpha_final_fraction=0.1)
     costs = {name: [engine.tune_firefly(problem, settings=run, seed=s).cost for s in SEEDS]
              for name, run in (("firefly_table1", table1), ("firefly_fa_ndim_moves", reference))}
     for name, fn in _others().items():
@@ -205,22 +230,35 @@ def _p90(values) -> float:
 
 def _reliability(tag: str, problem: engine.Problem) -> dict:
     """`host tune`'s search (``Settings()``) against scipy DE at the same evaluation budget,
-    and the paper's single run, over SEEDS_40: median, 90th percentile, time per search."""
+    and the paper's single run, over SEEDS_40: median, 90th percentile, evaluations, time per
+    search (wall and CPU)."""
     bounds = engine.default_bounds(problem)
     budget = firefly.Settings().evaluations
     runs: dict[str, list[float]] = {"firefly": [], "firefly_table1": [], "scipy_de": []}
     seconds: dict[str, list[float]] = {name: [] for name in runs}
+    cpu: dict[str, list[float]] = {name: [] for name in runs}
+    evaluations: dict[str, list[int]] = {name: [] for name in runs}
+
+    def de(seed):
+        return _de_best(problem, bounds, seed, budget), budget
+
+    def ours(settings):
+        def search(seed):
+            r = engine.tune_firefly(problem, settings=settings, seed=seed)
+            return r.cost, r.evaluations
+        return search
+
+    searches = {"firefly": ours(firefly.Settings()),
+                "firefly_table1": ours(firefly.Settings.table1()), "scipy_de": de}
     wins = 0
-    searches = {
-        "firefly": lambda seed: engine.tune_firefly(problem, seed=seed).cost,
-        "firefly_table1": lambda seed: engine.tune_firefly(
-            problem, settings=firefly.Settings.table1(), seed=seed).cost,
-        "scipy_de": lambda seed: _de_best(problem, bounds, seed, budget)}
     for seed in SEEDS_40:
         for name, search in searches.items():
-            t0 = time.perf_counter()
-            runs[name].append(search(seed))
+            t0, c0 = time.perf_counter(), time.process_time()
+            cost, used = search(seed)
             seconds[name].append(time.perf_counter() - t0)
+            cpu[name].append(time.process_time() - c0)
+            runs[name].append(cost)
+            evaluations[name].append(used)
         wins += runs["firefly"][-1] <= runs["scipy_de"][-1]
     n = len(SEEDS_40)
     out: dict = {}
@@ -230,9 +268,13 @@ def _reliability(tag: str, problem: engine.Problem) -> dict:
         out[f"{tag}_{name}_p90_cost_{n}_seeds"] = round(_p90(costs), 7)
         out[f"{tag}_{name}_p90_over_median_percent"] = round(100 * (_p90(costs) / median - 1), 3)
         out[f"{tag}_{name}_search_median_s"] = round(statistics.median(seconds[name]), 4)
+        out[f"{tag}_{name}_search_cpu_median_s"] = round(statistics.median(cpu[name]), 4)
+        out[f"{tag}_{name}_evaluations_max"] = int(max(evaluations[name]))
     de_median = statistics.median(runs["scipy_de"])
     out[f"{tag}_firefly_median_over_scipy_de"] = round(
         statistics.median(runs["firefly"]) / de_median, 6)
+    out[f"{tag}_firefly_p90_over_scipy_de_p90"] = round(
+        _p90(runs["firefly"]) / _p90(runs["scipy_de"]), 6)
     out[f"{tag}_firefly_no_worse_than_scipy_de_seeds_of_{n}"] = int(wins)
     return out
 
@@ -253,6 +295,13 @@ def _timing(problem: engine.Problem) -> dict:
             found[name] = engine.tune_firefly(problem, settings=settings, seed=0)
             wall[name].append(time.perf_counter() - t0)
             cpu[name].append(time.process_time() - c0)
+    ride = ride_problem()
+    engine.search(ride, seed=0)  # the ride's kernels warm too
+    for seed in range(WARM_RUNS):
+        t0, c0 = time.perf_counter(), time.process_time()
+        found["ride"] = engine.search(ride, seed=seed)
+        wall.setdefault("ride", []).append(time.perf_counter() - t0)
+        cpu.setdefault("ride", []).append(time.process_time() - c0)
     warm_s = statistics.median(wall["table1"])
     per_eval_s = warm_s / table1.evaluations
     default_s = statistics.median(wall["default"])
@@ -275,6 +324,11 @@ def _timing(problem: engine.Problem) -> dict:
         "search_default_max_evaluations": default.evaluations,
         "search_default_over_table1_time_x": round(default_s / warm_s, 2),
         "search_goal_s": 0.3,
+        "search_ride_warm_median_s": round(statistics.median(wall["ride"]), 3),
+        "search_ride_warm_runs_s": [round(r, 3) for r in wall["ride"]],
+        "search_ride_cpu_median_s": round(statistics.median(cpu["ride"]), 3),
+        "search_ride_evaluations_seed4": int(found["ride"].result.evaluations),
+        "search_ride_widened_seed4": list(found["ride"].widened),
         "firefly_2550_evals_warm_median_s": round(warm_s, 3),
         "firefly_2550_evals_warm_runs_s": [round(r, 3) for r in wall["table1"]],
         "firefly_2550_evals_cpu_median_s": round(statistics.median(cpu["table1"]), 3),
@@ -310,7 +364,8 @@ def raw_units_last_improvement(seed: int = 0) -> int:
     bounds = firefly.Bounds(lo, hi, np.zeros(3, bool))  # linear: no log scaling
     span2 = float(np.mean((hi - lo) ** 2))
     # gamma 0.5 in gain units is gamma * span^2 in the unit space (r_raw^2 = span^2 r_unit^2)
-    settings = firefly.Settings(gamma=0.5 * span2, alpha_final_fraction=1.0, reference=True)
+    settings = firefly.Settings.table1(gamma=0.5 * span2, alpha_final_fraction=1.0,
+                                       reference=True)
     return firefly.minimise(lambda g: engine.evaluate(problem, g).cost, bounds, settings,
                             seed).last_improvement
 
@@ -336,3 +391,45 @@ def run() -> dict:
     if missing:
         out["not_run"] = f"{', '.join(sorted(missing))}: not importable from {OPT_DIR}"
     return out
+
+
+DOCS = pathlib.Path(__file__).resolve().parent.parent / "docs" / "tuning.md"
+DOCS_BEGIN = "<!-- bench tune reliability: python -m bench.bench_tune docs -->"
+DOCS_END = "<!-- end bench tune reliability -->"
+
+
+def docs_table(tune: dict) -> str:
+    """docs/tuning.md's reliability table from bench/results.json's ``tune`` section."""
+    n = len(SEEDS_40)
+    rows = ["| plant | firefly, median / 90th pct | p90 over median | scipy DE, median / 90th "
+            "pct | firefly / DE median | seeds firefly <= DE | Table 1 single run, median / "
+            "90th pct | evaluations | CPU s per search: firefly / DE |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for tag in PLANTS:
+        def cost(name, tag=tag):
+            return (f"{tune[f'{tag}_{name}_median_cost_{n}_seeds']:.7g} / "
+                    f"{tune[f'{tag}_{name}_p90_cost_{n}_seeds']:.7g}")
+        rows.append(
+            f"| {tag} | {cost('firefly')} | {tune[f'{tag}_firefly_p90_over_median_percent']:.3f}"
+            f" % | {cost('scipy_de')} | {tune[f'{tag}_firefly_median_over_scipy_de']:.5f} | "
+            f"{tune[f'{tag}_firefly_no_worse_than_scipy_de_seeds_of_{n}']} / {n} | "
+            f"{cost('firefly_table1')} | {tune[f'{tag}_firefly_evaluations_max']} | "
+            f"{tune[f'{tag}_firefly_search_cpu_median_s']:.3f} / "
+            f"{tune[f'{tag}_scipy_de_search_cpu_median_s']:.3f} |")
+    return "\n".join(rows)
+
+
+def write_docs(results_path: pathlib.Path) -> None:
+    """Replace docs/tuning.md's reliability table with `docs_table` of ``results_path``."""
+    tune = json.loads(results_path.read_text())["tune"]
+    text = DOCS.read_text()
+    head, rest = text.split(DOCS_BEGIN, 1)
+    _, tail = rest.split(DOCS_END, 1)
+    DOCS.write_text(f"{head}{DOCS_BEGIN}\n{docs_table(tune)}\n{DOCS_END}{tail}")
+
+
+if __name__ == "__main__":
+    if sys.argv[1:] != ["docs"]:
+        raise SystemExit("usage: python -m bench.bench_tune docs  (docs/tuning.md's table from "
+                         "bench/results.json; `python -m bench tune` runs the benchmark)")
+    write_docs(pathlib.Path(__file__).resolve().parent / "results.json")

@@ -230,7 +230,7 @@ def _run_methods(problem, model, method, bounds, seed, runs, relay, quiet):
         if method in ("firefly", "all"):
             settings = firefly.Settings()
             found = {}
-            with click.progressbar(length=runs * (settings.generations + 1), label="firefly",
+            with click.progressbar(length=runs * settings.progress_steps, label="firefly",
                                    file=None if not quiet else _Null()) as bar:
                 for s in range(seed, seed + runs):
                     found[s] = engine.search(problem, bounds, settings, s,

@@ -48,38 +48,53 @@ from host import jit
 
 @dataclass(frozen=True)
 class Settings:
-    """Firefly parameters; ``alpha`` as a fraction of [0, 1].
+    """The search's parameters; ``alpha`` as a fraction of [0, 1].
 
-    The swarm is the paper's Table 1 (alpha 0.5, beta0 0.5, gamma 0.5, 50 fireflies, 50
-    generations).  By default ``starts`` such swarms run side by side from independent seeds,
-    then CMA-ES (`_polish`) refines the best ``polish_centres`` of their results:
-    ``polish_steps`` steps of ``polish_points`` samples, initial standard deviation
-    ``polish_step`` of the unit box, stopping once every deviation is under
-    ``polish_min_step``.  `table1` is the paper's single run.  ``alpha_final_fraction``:
-    alpha is damped geometrically to this fraction of its start over the generations (1: no
-    damping).  ``reference``: Yang's ``fa_ndim.m`` as written, one swarm of its moves (start
-    positions, a random kick per pairwise move with its ``alpha (rand - 1/2)``, the brightest
-    still) and nothing else: ``starts`` and the polish do not apply.
+    `host tune`'s search (the defaults): ``starts`` swarms of ``n_fireflies`` run
+    ``generations`` generations side by side from independent seeds (Table 1's alpha, beta0
+    and gamma; alpha damped geometrically to ``alpha_final_fraction`` of its start, 1: no
+    damping), then the polish refines their final fireflies, ``polish_steps`` steps of
+    ``polish_points`` evaluations each.  ``polish_method`` "de" (`_polish_de`): differential
+    evolution from the ``polish_points`` best fireflies, mutation factor drawn uniformly from
+    ``polish_f`` each step, crossover probability ``polish_cr``.  "cmaes" (`_polish`): CMA-ES
+    from the best ``polish_centres`` swarms' best, initial standard deviation ``polish_step``
+    of the unit box, stopping once every deviation is under ``polish_min_step``.
+    `table1` is the paper's configuration, one swarm of 50 fireflies over 50 generations.
+    ``reference``: Yang's ``fa_ndim.m`` as written, one swarm of its moves (start positions, a
+    random kick per pairwise move with its ``alpha (rand - 1/2)``, the brightest still) and
+    nothing else: ``starts`` and the polish do not apply.
     """
 
-    n_fireflies: int = 50
-    generations: int = 50
+    n_fireflies: int = 17
+    generations: int = 10
     alpha: float = 0.5
     beta0: float = 0.5
     gamma: float = 0.5
-    alpha_final_fraction: float = 0.001
+    alpha_final_fraction: float = 0.1
     reference: bool = False
     starts: int = 3
-    polish_steps: int = 40
-    polish_points: int = 50
+    polish_steps: int = 39
+    polish_points: int = 51
+    polish_method: str = "de"
+    polish_f: tuple[float, float] = (0.5, 1.0)
+    polish_cr: float = 0.9
     polish_centres: int = 1
     polish_step: float = 0.05
     polish_min_step: float = 1e-6
 
+    def __post_init__(self):
+        if self.polish_method not in ("de", "cmaes"):
+            raise ValueError(f"polish_method {self.polish_method!r}: want 'de' or 'cmaes'")
+        if (self.polish_method == "de" and self.polish_steps and not self.reference
+                and min(self.polish_points, self.starts * self.n_fireflies) < 3):
+            raise ValueError("differential evolution needs a population of 3 at least")
+
     @classmethod
     def table1(cls, **changes) -> Settings:
-        """The paper's configuration: one swarm of Table 1, no restarts, no polish."""
-        return cls(**{"starts": 1, "polish_steps": 0, **changes})
+        """The paper's configuration: one swarm of Table 1 (50 fireflies, 50 generations, alpha
+        damped to 0.001 of its start), no restarts, no polish."""
+        return cls(**{"n_fireflies": 50, "generations": 50, "alpha_final_fraction": 0.001,
+                      "starts": 1, "polish_steps": 0, **changes})
 
     @property
     def swarms(self) -> int:
@@ -87,9 +102,11 @@ class Settings:
 
     @property
     def polish_budget(self) -> int:
-        """The most evaluations the polish may take (it stops early once converged)."""
+        """The most evaluations the polish may take (CMA-ES stops early once converged)."""
         if self.reference or not self.polish_steps:
             return 0
+        if self.polish_method == "de":
+            return self.polish_steps * self.polish_points
         return self.polish_steps * self.polish_points * min(self.polish_centres, self.starts)
 
     @property
@@ -209,7 +226,14 @@ def minimise(cost: Callable[[np.ndarray], np.ndarray], bounds: Bounds,
     swarm_best = np.argmin(costs, axis=1)
     centres = x[np.arange(starts), swarm_best].copy()
     swarm_costs = costs[np.arange(starts), swarm_best].copy()
-    if polish_steps:
+    if polish_steps and settings.polish_method == "de":
+        px, pc, used = _polish_de(cost, bounds, x.reshape(-1, dims), costs.ravel(), settings,
+                                  rngs[0], None if progress is None else lambda step: progress(
+                                      settings.generations + 1 + step, total))
+        evaluations += used
+        if pc < best_c:
+            best_x, best_c = px, pc
+    elif polish_steps:
         chosen = np.argsort(swarm_costs, kind="stable")[:settings.polish_centres]
         centres, centre_costs, used = _polish(
             cost, bounds, centres[chosen], swarm_costs[chosen], settings, rngs[0],
@@ -292,6 +316,46 @@ def _polish(cost, bounds: Bounds, centres: np.ndarray, centre_costs: np.ndarray,
         if step_done:
             step_done(step)
     return best_x, best_c, used
+
+
+def _polish_de(cost, bounds: Bounds, x: np.ndarray, c: np.ndarray, settings: Settings,
+               rng: np.random.Generator, step_done) -> tuple:
+    """Differential evolution (Storn and Price's best/1/bin, one call of ``cost`` a step) on
+    the ``polish_points`` best rows of ``x`` (points of [0, 1]^d, costs ``c``).
+
+    Each member i's trial is the best member plus F times the difference of two other distinct
+    members, each coordinate taken from it with probability ``polish_cr`` (one at least) and
+    from member i otherwise; a coordinate outside [0, 1] is drawn anew uniformly (as scipy
+    does); the trial replaces member i if it is not dearer.  F is drawn from ``polish_f`` each
+    step (dither).  The population's own spread sets the step, and the one-to-one greedy choice
+    keeps any isolated low point it samples.  Returns the best point, its cost and the
+    evaluations used.
+    """
+    keep = np.argsort(c, kind="stable")[:settings.polish_points]
+    pop, pop_c = x[keep].copy(), c[keep].copy()
+    m, dims = pop.shape
+    lo_f, hi_f = settings.polish_f
+    rows = np.arange(m)
+    for step in range(1, settings.polish_steps + 1):
+        f = lo_f + (hi_f - lo_f) * rng.random()
+        best = int(np.argmin(pop_c))
+        # two distinct members other than i: ranks of random keys with i's own pushed last
+        keys = rng.random((m, m))
+        keys[rows, rows] = 2.0
+        pick = np.argsort(keys, axis=1)[:, :2]
+        mutant = pop[best] + f * (pop[pick[:, 0]] - pop[pick[:, 1]])
+        cross = rng.random((m, dims)) < settings.polish_cr
+        cross[rows, rng.integers(0, dims, m)] = True
+        trial = np.where(cross, mutant, pop)
+        outside = (trial < 0.0) | (trial > 1.0)
+        trial = np.where(outside, rng.random((m, dims)), trial)
+        trial_c = _evaluate(cost, bounds, trial)
+        better = trial_c <= pop_c
+        pop[better], pop_c[better] = trial[better], trial_c[better]
+        if step_done:
+            step_done(step)
+    k = int(np.argmin(pop_c))
+    return pop[k].copy(), float(pop_c[k]), settings.polish_steps * m
 
 
 def _evaluate(cost, bounds: Bounds, x: np.ndarray) -> np.ndarray:

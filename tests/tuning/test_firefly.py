@@ -58,9 +58,10 @@ def test_progress_is_reported_every_generation():
     assert settings.progress_steps == 35
 
 
-def test_starts_run_side_by_side_and_the_first_is_the_single_run():
+def test_starts_run_side_by_side_and_each_is_a_single_run():
     """Each swarm its own stream, one call of the cost per generation for all of them: the
-    first swarm is exactly the paper's single run of the same seed, the others differ."""
+    first swarm is exactly the single run of the same swarm settings and seed, the others
+    differ; the polish then only improves on them, within its budget."""
     problem = _problem()
     calls = []
 
@@ -69,31 +70,82 @@ def test_starts_run_side_by_side_and_the_first_is_the_single_run():
         return engine.evaluate(problem, g).cost
 
     bounds = engine.default_bounds(problem)
-    single = firefly.minimise(cost, bounds, firefly.Settings.table1(), seed=7)
+    default = firefly.Settings()
+    single = firefly.minimise(cost, bounds, firefly.Settings(starts=1, polish_steps=0), seed=7)
     calls.clear()
     three = firefly.minimise(cost, bounds, firefly.Settings(polish_steps=0), seed=7)
-    assert calls == [150] * 51 and three.evaluations == 3 * 2550
+    n = default.n_fireflies
+    assert calls == [3 * n] * (default.generations + 1)
+    assert three.evaluations == 3 * n * (default.generations + 1)
     assert three.swarm_costs[0] == single.cost
     assert len(set(three.swarm_costs)) == 3
     assert three.cost == min(three.swarm_costs)
-    polished = firefly.minimise(cost, bounds, firefly.Settings(), seed=7)
+    calls.clear()
+    polished = firefly.minimise(cost, bounds, default, seed=7)
+    assert calls[default.generations + 1:] == [default.polish_points] * default.polish_steps
     assert np.array_equal(polished.swarm_costs, three.swarm_costs)
     assert polished.cost <= three.cost
-    assert polished.evaluations <= firefly.Settings().evaluations
+    assert polished.evaluations == sum(calls) == default.evaluations
     assert engine.evaluate(problem, polished.gains[None, :]).cost[0] == polished.cost
 
 
-def test_the_polish_converges_where_the_swarm_stops():
-    """On a narrow valley the swarm alone stops short; the polish takes it to the floor."""
+def test_table1_is_the_papers_single_run():
+    t1 = firefly.Settings.table1()
+    assert (t1.n_fireflies, t1.generations, t1.alpha, t1.beta0, t1.gamma) == (50, 50, 0.5,
+                                                                              0.5, 0.5)
+    assert t1.swarms == 1 and t1.polish_budget == 0 and t1.evaluations == 2550
+    with pytest.raises(ValueError):
+        firefly.Settings(polish_method="simplex")
+
+
+@pytest.mark.parametrize("method, floor", [("de", 1e-2), ("cmaes", 5e-3)])
+def test_the_polish_converges_where_the_swarm_stops(method, floor):
+    """On a narrow curved valley the swarms alone stop short; either polish takes them at
+    least ten times lower, CMA-ES (which learns the valley's direction) further."""
     b = firefly.Bounds.from_ranges([0, 0, 0], [1, 1, 1])
 
     def valley(g):
         return (g[:, 0] - 0.3) ** 2 + 1e4 * (g[:, 1] - g[:, 0] ** 2) ** 2 + np.abs(g[:, 2] - 0.7)
 
+    settings = firefly.Settings(polish_method=method)
     swarm = firefly.minimise(valley, b, firefly.Settings(polish_steps=0), seed=3)
-    polished = firefly.minimise(valley, b, firefly.Settings(), seed=3)
+    polished = firefly.minimise(valley, b, settings, seed=3)
     assert polished.cost < 0.1 * swarm.cost
-    assert polished.cost < 1e-5
+    assert polished.cost < floor
+
+
+def test_the_de_polish_is_best_1_bin_with_greedy_selection():
+    """One step by hand: best + F (x_r1 - x_r2) with r1 != r2 != i, binomial crossover, a
+    coordinate outside the box redrawn, and a trial kept only where it is not dearer."""
+    settings = firefly.Settings(polish_steps=1, polish_points=6, polish_f=(0.7, 0.7),
+                                polish_cr=0.5)
+    rng = np.random.default_rng(5)
+    x, c = rng.random((8, 3)), rng.random(8)
+    b = firefly.Bounds.from_ranges([0, 0, 0], [1, 1, 1])
+    seen = []
+
+    def cost(g):
+        seen.append(g.copy())
+        return np.sum(g, axis=1)
+
+    best_x, best_c, used = firefly._polish_de(cost, b, x, c, settings,
+                                              np.random.default_rng(11), None)
+    r = np.random.default_rng(11)
+    pop = x[np.argsort(c, kind="stable")[:6]]
+    f = 0.7 + 0.0 * r.random()
+    keys = r.random((6, 6))
+    np.fill_diagonal(keys, 2.0)
+    pick = np.argsort(keys, axis=1)[:, :2]
+    assert np.all(pick[:, 0] != pick[:, 1]) and np.all(pick != np.arange(6)[:, None])
+    mutant = pop[np.argmin(np.sort(c)[:6])] + f * (pop[pick[:, 0]] - pop[pick[:, 1]])
+    cross = r.random((6, 3)) < 0.5
+    cross[np.arange(6), r.integers(0, 3, 6)] = True
+    trial = np.where(cross, mutant, pop)
+    trial = np.where((trial < 0) | (trial > 1), r.random((6, 3)), trial)
+    assert used == 6 and np.array_equal(seen[0], trial)
+    kept = np.where((np.sum(trial, axis=1) <= np.sort(c)[:6])[:, None], trial, pop)
+    kept_c = np.minimum(np.sum(trial, axis=1), np.sort(c)[:6])
+    assert best_c == kept_c.min() and np.array_equal(best_x, kept[np.argmin(kept_c)])
 
 
 def _attract(x, i, j, beta0, gamma):
@@ -130,23 +182,30 @@ def test_moves_are_the_documented_update():
 
 def test_sequential_moves_beat_fa_ndims_on_the_board_loop():
     problem = _problem()
-    fa_ndim = firefly.Settings(reference=True, alpha_final_fraction=0.1)
+    fa_ndim = firefly.Settings.table1(reference=True, alpha_final_fraction=0.1)
     ours = [engine.tune_firefly(problem, settings=firefly.Settings.table1(), seed=s).cost
             for s in range(3)]
     theirs = [engine.tune_firefly(problem, settings=fa_ndim, seed=s).cost for s in range(3)]
     assert np.median(ours) < np.median(theirs)
 
 
-@pytest.mark.parametrize("name", ["reson2", "p3z1"])
-def test_the_default_search_lands_in_one_basin_from_seeds_not_chosen(name):
-    """On two of the plants the settings were chosen on (`bench.bench_tune.TUNING_PLANTS`;
-    the benchmark reports the others), the default search's 90th percentile of best cost is
-    within 1 % of its median over ten consecutive seeds fixed before the test first ran
-    (2000-2009: neither the benchmark's 0-39 nor the 1000-1039 the settings were chosen on).
-    The paper's single run fails it on both plants (see docs/tuning.md)."""
+@pytest.mark.parametrize("name", ["reson2", "p3z1", "nmp2"])
+def test_the_default_search_is_reliable_and_no_worse_than_scipy_de_on_seeds_not_chosen(name):
+    """On plants the settings were chosen on (`bench.bench_tune.TUNING_PLANTS`; the benchmark
+    reports the others), over ten consecutive seeds fixed before the test first ran (2000-2009:
+    neither the benchmark's 0-39 nor the 1000-1039 the settings were chosen on): the default
+    search's 90th percentile of best cost within 1 % of its median, and that median no worse
+    than scipy DE's given the same evaluations.  The paper's single run fails the first on
+    reson2 and p3z1, the search of before (three Table 1 swarms and CMA-ES, 9 650 evaluations)
+    the second on p3z1 and nmp2 (see docs/tuning.md)."""
     problem = bench_tune._problem(bench_tune.TUNING_PLANTS[name])
-    costs = np.array([engine.tune_firefly(problem, seed=s).cost for s in range(2000, 2010)])
+    bounds = engine.default_bounds(problem)
+    budget = firefly.Settings().evaluations
+    seeds = range(2000, 2010)
+    costs = np.array([engine.tune_firefly(problem, bounds, seed=s).cost for s in seeds])
+    de = np.array([bench_tune._de_best(problem, bounds, s, budget) for s in seeds])
     assert np.percentile(costs, 90) <= 1.01 * np.median(costs), costs
+    assert np.median(costs) <= np.median(de), (costs, de)
 
 
 def test_firefly_beats_ziegler_nichols_on_the_fixed_point_loop():
