@@ -68,7 +68,8 @@ def current_headroom_duty(plant: DiscretePlant, accel_limit_rpm_per_s: float | N
 
 
 def simulate(plant: DiscretePlant, gains: loopconfig.SwarmGains, setpoint_q4,
-             config: loopconfig.LoopConfig, step_rpm: float | None = None, record: bool = True,
+             config: loopconfig.LoopConfig, step_rpm: float | None = None,
+             record: bool | str = True,
              compiled: bool = True, start: operating.OperatingPoint | None = None,
              load_duty=None, headroom_duty: float = math.inf) -> metrics.LoopRun:
     """Run the loop for every gain set in ``gains`` over the setpoint sequence.
@@ -85,8 +86,9 @@ def simulate(plant: DiscretePlant, gains: loopconfig.SwarmGains, setpoint_q4,
     step_rpm : float, optional
         When given (> 0), the run is a step from ``start`` (rest by default) to ``step_rpm``
         and its `metrics.StepMetrics` are measured as it runs (``metrics.LoopRun.metrics``).
-    record : bool
-        Keep the (T, N) traces; False saves their memory when only the metrics are wanted.
+    record : bool or "rpm"
+        Keep the (T, N) traces; False saves their memory when only the metrics are wanted,
+        "rpm" keeps only the true speed's (the measurement's and the duty's are None).
     compiled : bool
         False runs the reference `kernels.loop` as plain Python, candidate by candidate (the
         same results; for tests and the benchmark's baseline), as True does without numba.
@@ -112,7 +114,10 @@ def simulate(plant: DiscretePlant, gains: loopconfig.SwarmGains, setpoint_q4,
     n_sp = 1 if sp.ndim == 1 else sp.shape[1]
     if n_sp not in (1, n):
         raise ValueError("setpoint_q4 must have shape (T,) or (T, N)")
+    if record not in (True, False, "rpm"):
+        raise ValueError(f"record {record!r}: want True, False or 'rpm'")
     traces = steps * n if record else 0
+    rpm_only = record == "rpm"
     load = np.zeros(steps) if load_duty is None else np.broadcast_to(
         np.asarray(load_duty, dtype=float), (steps,)).copy()
     if not np.all(np.isfinite(load)):
@@ -120,7 +125,7 @@ def simulate(plant: DiscretePlant, gains: loopconfig.SwarmGains, setpoint_q4,
     if not headroom_duty > 0:
         raise ValueError("headroom_duty must be > 0")
     args = _kernel_args(plant, gains, sp, n_sp, config, step_rpm, traces, start, load,
-                        headroom_duty)
+                        headroom_duty, 0 if rpm_only else traces)
     if compiled and jit.COMPILED:
         kernels.lockstep(*args)
     else:  # in plain Python, candidate by candidate on Python numbers is the fastest
@@ -132,16 +137,21 @@ def simulate(plant: DiscretePlant, gains: loopconfig.SwarmGains, setpoint_q4,
     shape = (steps, n)
     return metrics.LoopRun(np.arange(steps) * config.dt_s,
                            rpm.reshape(shape) if record else None,
-                           meas.reshape(shape).astype(np.int64, copy=False) if record else None,
-                           duty.reshape(shape).astype(np.int64, copy=False) if record else None,
+                           meas.reshape(shape).astype(np.int64, copy=False)
+                           if record and not rpm_only else None,
+                           duty.reshape(shape).astype(np.int64, copy=False)
+                           if record and not rpm_only else None,
                            config, figures)
 
 
 def _kernel_args(plant, gains, sp, n_sp, config, step_rpm, traces, start, load,
-                 headroom_duty=math.inf) -> list:
-    """`kernels.loop`'s arguments: flat arrays, outputs and scratch included.  No step
+                 headroom_duty=math.inf, other_traces=None) -> list:
+    """`kernels.loop`'s arguments: flat arrays, outputs and scratch included: ``traces``
+    values of the true speed's trace, ``other_traces`` (default ``traces``) of the
+    measurement's and the duty's, uninitialised (the kernels write every one).  No step
     (``step_rpm`` None) is passed as a step to the start's own speed, which the kernel does not
     measure."""
+    other = traces if other_traces is None else other_traces
     if len(load) < sp.shape[0]:  # the kernels index it unchecked, one value a step
         raise ValueError(f"load_duty: {len(load)} values for {sp.shape[0]} steps")
     n, order, delay = gains.size, plant.order, config.delay_samples
@@ -154,7 +164,7 @@ def _kernel_args(plant, gains, sp, n_sp, config, step_rpm, traces, start, load,
             np.ascontiguousarray(plant.b[:, 0], dtype=float),
             np.ascontiguousarray(plant.c[0], dtype=float),
             np.ascontiguousarray(sp).ravel(), gains.packed(), cfg,
-            np.zeros(traces), np.zeros(traces, dtype=np.int64), np.zeros(traces, dtype=np.int64),
+            np.empty(traces), np.empty(other, dtype=np.int64), np.empty(other, dtype=np.int64),
             np.full(n * kernels.METRICS, np.nan), x.ravel(),
             np.full(n * (delay + 1), start.rpm_q4, dtype=np.int64),
             np.array([start.rpm if step_rpm is None else step_rpm, config.dt_s, start.rpm,

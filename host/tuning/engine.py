@@ -218,7 +218,7 @@ def evaluate(problem: Problem, gains: np.ndarray, record: bool = False,
     ride = problem.objective == "ride"
     if ride or full:
         try:
-            hill, hill_run = _hill(problem, sg, start)
+            hill, hill_run = _hill(problem, sg, start, record)
         except ValueError:  # a paper step to a speed the loop cannot hold on a hill
             if ride:
                 raise
@@ -240,10 +240,11 @@ def evaluate(problem: Problem, gains: np.ndarray, record: bool = False,
                       mg.stable & (misses == 0), hill_run if record else None)
 
 
-def _hill(problem: Problem, sg: loopconfig.SwarmGains,
-          start: operating.OperatingPoint) -> tuple[HillMetrics, metrics.LoopRun]:
+def _hill(problem: Problem, sg: loopconfig.SwarmGains, start: operating.OperatingPoint,
+          record: bool = True) -> tuple[HillMetrics, metrics.LoopRun]:
     """The hill from the operating point ``start`` (the step's start; rest has no hill to
-    hold, so a step from rest takes its hill at the setpoint's operating point)."""
+    hold, so a step from rest takes its hill at the setpoint's operating point); ``record``
+    False keeps only the speed's trace in the run (all the figures need)."""
     if start.rpm == 0:
         start = operating.operating_point(problem.plant, problem.config, problem.setpoint_rpm)
     if not 0 <= start.duty_q27 / DUTY_ONE - problem.ride.hill_duty <= (
@@ -253,7 +254,8 @@ def _hill(problem: Problem, sg: loopconfig.SwarmGains,
     steps = int(round(problem.horizon_s * problem.config.rate_hz))
     run = closedloop.simulate(problem.plant, sg, np.full(steps, start.rpm_q4), problem.config,
                               start=start, load_duty=problem.ride.hill_duty,
-                              headroom_duty=problem.headroom_duty())
+                              headroom_duty=problem.headroom_duty(),
+                              record=True if record else "rpm")
     band = hill_band_rpm(operating.dc_gain(problem.plant), problem.ride.hill_duty)
     return _hill_figures(run.rpm, start.rpm_q4 / 16.0, band, problem.config.dt_s, True), run
 

@@ -52,7 +52,7 @@ def run_candidate(j, n, a, b, c, sp_q4, coef, cfg, rpm_out, meas_out, duty_out, 
     slots = delay + 1  # ring buffer: a measurement is used `delay` steps after it is taken
     po = j * slots
     sp_col = j if n_sp > 1 else 0
-    record = len(duty_out) > 0
+    record, record_rpm = len(duty_out) > 0, len(rpm_out) > 0
     start_q4, start_q27 = cfg[8], cfg[9]
     sp_q12, prev_q4, d_q27 = start_q4 << SP_SHIFT, start_q4, 0  # Pid.reset(start_q4, start_q27)
     i_q27 = hi if start_q27 > hi else lo if start_q27 < lo else start_q27
@@ -77,8 +77,9 @@ def run_candidate(j, n, a, b, c, sp_q4, coef, cfg, rpm_out, meas_out, duty_out, 
             coef_j, cfg[4], cfg[5], lo, hi, sp_q12, prev_q4, d_q27, i_q27,
             sp_q4[k * n_sp + sp_col], y_q4)
         duty = output(request, duty, hi, duty_slew)
-        if record:
+        if record_rpm:
             rpm_out[k * n + j] = rpm
+        if record:
             meas_out[k * n + j] = y_q4
             duty_out[k * n + j] = duty
         if measure:
@@ -110,7 +111,7 @@ def lockstep(a, b, c, sp_q4, coef, cfg, rpm_out, meas_out, duty_out, table, x, p
     step_rpm, dt_s, from_rpm, inv_gain, headroom = rt[0], rt[1], rt[2], rt[3], rt[4]
     measure = step_rpm != from_rpm
     step_size = step_rpm - from_rpm if measure else 1.0
-    record = len(duty_out) > 0
+    record, record_rpm = len(duty_out) > 0, len(rpm_out) > 0
     slots = delay + 1
     kc = np.empty((COEFS, n), dtype=np.int64)  # the coefficients, one row per kind
     xs = np.empty((order, n))  # the plant states
@@ -171,9 +172,11 @@ def lockstep(a, b, c, sp_q4, coef, cfg, rpm_out, meas_out, duty_out, table, x, p
                     (t10[j], t90[j], t_out[j], y_max[j], itae[j], iae[j], ise[j], itse[j],
                      duty_max[j], at_limit[j], err[j]),
                     k, t_s, (taken[now, j] / RPM_ONE - from_rpm) / step_size, duty[j], lo, hi)
-        if record:
+        if record_rpm:
             for j in range(n):
                 rpm_out[k * n + j] = rpm[j]
+        if record:
+            for j in range(n):
                 meas_out[k * n + j] = taken[slot, j]
                 duty_out[k * n + j] = duty[j]
         for i in range(order):  # x <- A x + B u, summed as in `plant_step`

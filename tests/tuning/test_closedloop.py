@@ -452,6 +452,22 @@ def test_figures_measured_while_running_equal_those_of_the_recorded_run():
     assert quiet.duty_q27 is None and np.array_equal(quiet.metrics.itae, run.metrics.itae)
 
 
+@pytest.mark.parametrize("compiled", [True, False])
+def test_a_speed_only_record_is_the_full_records_speed(compiled):
+    """``record="rpm"`` (the hill's figures need only the speed) keeps the same trace, to the
+    bit, on both drivers, and no measurement or duty trace."""
+    config = LoopConfig()
+    plant = discrete.discretise([400.0], np.polymul([0.5, 1], [0.05, 1]), config.rate_hz)
+    gains = loopconfig.swarm_gains(*_random_gains(np.random.default_rng(9), 5), config)
+    start = operating.operating_point(plant, config, 150.0)
+    sp = closedloop.step_setpoint_q4(150, 2, config)
+    full, rpm = (closedloop.simulate(plant, gains, sp, config, start=start, load_duty=-0.05,
+                                     record=r, compiled=compiled) for r in (True, "rpm"))
+    assert np.array_equal(full.rpm, rpm.rpm) and rpm.rpm_q4 is None and rpm.duty_q27 is None
+    with pytest.raises(ValueError):
+        closedloop.simulate(plant, gains, sp, config, record="duty")
+
+
 def test_figures_are_of_the_speed_as_measured_in_rpm_q4():
     # A residual below half of 1/16 rpm reads as 0 on the board: it costs nothing, while one
     # that reads as 1/16 rpm off does, and simulate scores the same quantised speed.
