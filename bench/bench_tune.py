@@ -153,8 +153,9 @@ def _unit_cost(problem: engine.Problem, bounds: firefly.Bounds):
     return cost, count
 
 
-def _de_best(problem, bounds, seed: int, budget: int = 2550) -> float:
-    """scipy's differential_evolution, best cost within ``budget`` evaluations."""
+def de_search(problem, bounds, seed: int, budget: int = 2550) -> tuple[float, np.ndarray]:
+    """scipy's differential_evolution within ``budget`` evaluations of the tuner's cost: the
+    best cost and its gains."""
     cost, count = _unit_cost(problem, bounds)
     per_generation = 17 * 3
     res = optimize.differential_evolution(
@@ -162,7 +163,12 @@ def _de_best(problem, bounds, seed: int, budget: int = 2550) -> float:
         maxiter=budget // per_generation - 1, tol=0.0, seed=seed, vectorized=True,
         updating="deferred", polish=False, init="random")
     assert count[0] <= budget, count[0]  # 51 per generation, the initial one included
-    return float(res.fun)
+    return float(res.fun), bounds.to_gains(np.atleast_2d(res.x))[0]
+
+
+def _de_best(problem, bounds, seed: int, budget: int = 2550) -> float:
+    """scipy's differential_evolution, best cost within ``budget`` evaluations."""
+    return de_search(problem, bounds, seed, budget)[0]
 
 
 def _niapy_best(problem, bounds, seed: int) -> float:
