@@ -27,12 +27,13 @@ Alpha is damped every generation, ``alpha_t = alpha f ** (t / generations)``, so
 ``f`` (default 0.001) of its start: a wide search first, a fine one at the end (Yang's
 ``alpha_new`` damps to ``1e-4 / 0.9``).
 
-One swarm lands in a poor basin from some seeds, and stops short of the optimum on a ridge
-(where the best gains sit against a margin constraint).  So the default search
-(`Settings()`) runs several swarms side by side from independent seeds and then refines the
-best with a covariance-matrix-adaptation evolution strategy (`_polish`), which learns the
-ridge's direction; `Settings.table1` is the paper's single run.  docs/tuning.md has the
-measurements behind each choice.
+One swarm lands in a poor basin from some seeds, and the cost's lowest points are isolated
+(rippled by the speed's 1/16 rpm quantisation), which a search that models the cost as smooth
+averages over.  So the default search (`Settings()`) runs three small swarms side by side from
+independent seeds and then differential evolution from their fireflies (`_polish_de`), whose
+greedy one-to-one choice keeps any low point it samples; a covariance-matrix-adaptation
+evolution strategy (`_polish`) is the other polish.  `Settings.table1` is the paper's single
+run.  docs/tuning.md has the measurements behind each choice.
 """
 
 from __future__ import annotations
@@ -177,9 +178,10 @@ def minimise(cost: Callable[[np.ndarray], np.ndarray], bounds: Bounds,
     """Minimise ``cost`` (gains of shape (N, d) -> costs (N,)) over ``bounds``.
 
     ``settings.starts`` swarms run side by side (one call of ``cost`` per generation for all
-    of them), then the polish refines the best ``polish_centres`` of their results.
+    of them), then the polish (``settings.polish_method``) refines their results.
     Reproducible for a given ``seed`` (numpy Generators; the first swarm's stream is
-    ``default_rng(seed)``, so `Settings.table1` is the single run of before).
+    ``default_rng(seed)``, so the first of ``starts`` swarms is the single run of the same
+    swarm settings).
     ``progress(done, total)`` is called after each generation's and each polish step's
     evaluation.
     """
