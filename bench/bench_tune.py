@@ -422,6 +422,13 @@ def docs_table(tune: dict) -> str:
             f"{cost('firefly_table1')} | {tune[f'{tag}_firefly_evaluations_max']} | "
             f"{tune[f'{tag}_firefly_search_cpu_median_s']:.3f} / "
             f"{tune[f'{tag}_scipy_de_search_cpu_median_s']:.3f} |")
+    ride_cpu, ride_wall = tune["search_ride_cpu_median_s"], tune["search_ride_warm_median_s"]
+    itae_cpu, itae_wall = tune["search_default_cpu_median_s"], tune["search_default_warm_median_s"]
+    rows += ["", f"`host tune`'s search (the ride on the motor, `ride_problem`, warm, median of "
+             f"{WARM_RUNS} seeds): **{ride_cpu:.3f} s of CPU**, {ride_wall:.3f} s wall, "
+             f"{tune['search_ride_evaluations_seed4']} evaluations; the benchmark's ITAE search "
+             f"{itae_cpu:.3f} s of CPU, {itae_wall:.3f} s wall (goal {tune['search_goal_s']:g} "
+             "s)."]
     return "\n".join(rows)
 
 
