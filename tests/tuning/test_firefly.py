@@ -4,6 +4,7 @@ import numpy as np
 import pytest
 
 from bench import bench_tune
+from firmware.fixedpoint import DUTY_ONE, RPM_MAX_Q4
 from host.tuning import discrete, engine, firefly, loopconfig
 
 MOTOR = ([400.0], np.polymul([0.5, 1.0], [0.05, 1.0]))
@@ -229,3 +230,49 @@ def test_penalties_raise_the_cost_of_violating_gains():
     assert ev.margins.gain_margin_db[0] < problem.constraints.min_gain_margin_db
     assert ev.cost[0] > ev.metrics.itae[0] * 1.5
     assert ev.cost[1] == pytest.approx(ev.metrics.itae[1])
+
+
+def _independent_step(num, den, q23, setpoint_rpm: float, horizon_s: float = 10.0):
+    """A step from rest scored without the tuner's loop: `firmware.pid.Pid` and the failsafe's
+    output stage (as `App` builds them) around python-control's ZOH sampling of num/den, the
+    speed measured as the board does (rpm_q4, round half to even) and used one period later.
+    Returns the ITAE of e/r on the measured speed (s^2) and the overshoot (%)."""
+    import control
+
+    config = loopconfig.LoopConfig()
+    plant = control.c2d(control.ss(control.tf(num, den)), config.dt_s, "zoh")
+    a, b, c = np.asarray(plant.A), np.asarray(plant.B)[:, 0], np.asarray(plant.C)[0]
+    pid, fs = config.firmware_pid(), config.firmware_output()
+    pid.set_gains(*(int(g) for g in q23))
+    pid.reset(0, config.out_min_q27)
+    x, used_q4, duty = np.zeros(len(a)), 0, 0
+    sp_q4 = int(round(setpoint_rpm * 16))
+    itae, peak = 0.0, 0.0
+    for k in range(int(round(horizon_s * config.rate_hz))):
+        taken_q4 = round(min(max(float(c @ x) * 16, -RPM_MAX_Q4), RPM_MAX_Q4))
+        duty = fs.output(pid.step(sp_q4, used_q4), 0)
+        used_q4 = taken_q4  # one period of measurement delay
+        y = taken_q4 / 16 / setpoint_rpm
+        itae += k * config.dt_s * abs(1 - y) * config.dt_s
+        peak = max(peak, y)
+        x = a @ x + b * (duty / DUTY_ONE)
+    return itae, max(0.0, peak - 1) * 100
+
+
+def test_the_chosen_gains_are_as_good_as_scipy_des_on_a_loop_that_is_not_the_tuners():
+    """On a tuning plant (nmp2) over five seeds, the default search's gains and scipy DE's at
+    the same budget, scored by `_independent_step`: ours meet the overshoot limit, and their
+    median ITAE is no worse than DE's (the margins of the same gains are checked against
+    python-control in tests/tuning/test_closedloop.py)."""
+    plant = bench_tune.TUNING_PLANTS["nmp2"]
+    problem = bench_tune._problem(plant)
+    bounds = engine.default_bounds(problem)
+    ours, theirs = [], []
+    for seed in range(3000, 3005):
+        found = engine.tune_firefly(problem, bounds, seed=seed)
+        _, de_gains = bench_tune.de_search(problem, bounds, seed, firefly.Settings().evaluations)
+        for gains, out in ((found.gains, ours), (de_gains, theirs)):
+            out.append(_independent_step(plant.num, plant.den, engine.quantise(gains[None])[0],
+                                         plant.setpoint_rpm))
+    assert all(o <= problem.constraints.max_overshoot_percent for _, o in ours), ours
+    assert np.median([i for i, _ in ours]) <= np.median([i for i, _ in theirs]), (ours, theirs)
