@@ -106,7 +106,8 @@ def run_chain(plant: str, out: pathlib.Path, speed: float, rpm: float, small,
         for method in stepped(gains, wanted):
             _say(f"push the {method} gains and run a {rpm:g} rpm step")
             measured[method] = push_and_step(port, out, method, ("--rpm", str(rpm),
-                                                                 "--seconds", "10"))
+                                                                 "--seconds", "10"),
+                                             predicted=gains["methods"][method])
         result = {"gains": gains, "measured": measured,
                   "small": small_signal(port, out, small, wanted)}
     finally:
@@ -130,7 +131,9 @@ def small_signal(port: str, out: pathlib.Path, small,
              f"at {r0} rpm")
         measured[method] = push_and_step(
             port, out, method, ("--from-rpm", r0, "--rpm", r1, "--seconds", seconds),
-            "_small")
+            "_small", gains["methods"][method])
+        if method not in ran(measured):
+            continue
         measured[method]["hill"] = host(
             "step", port, "--from-rpm", r0, "--hill", hill, "--seconds", seconds, "-o",
             str(out / f"hill_{method}.csv"), "--json", json_out=True) or {}
@@ -138,20 +141,40 @@ def small_signal(port: str, out: pathlib.Path, small,
 
 
 def push_and_step(port: str, out: pathlib.Path, method: str, step_args: tuple,
-                  tag: str = "") -> dict:
+                  tag: str = "", predicted: dict | None = None) -> dict:
+    """Push one method's gains and run the step; a method that cannot run is a row, not the end.
+
+    Gains `host push` refuses for their margins are forced (the emulator can take them), except
+    those unstable on the model: measuring a divergent loop shows nothing, so they are skipped.
+    A step that fails (it did not settle, say) is recorded and the motor stopped.
+    """
     gains_path = str(out / f"gains{tag}.json")
     try:
         host("push", port, gains_path, "--method", method)
         forced = False
     except DemoError:
+        if (predicted or {}).get("gain_margin_db") == "-inf":
+            print(f"(push refused the {method} gains: their loop is unstable on the model, so "
+                  "the demo does not force them onto the motor)")
+            return {"skipped": "unstable on the model"}
         print(f"(push refused the {method} gains for their margins; the emulator can take "
               "them, a real motor should not: pushing with --force to measure them)")
         host("push", port, gains_path, "--method", method, "--force")
         forced = True
-    result = host("step", port, *step_args, "-o", str(out / f"step{tag}_{method}.csv"),
-                  "--json", json_out=True) or {}
+    try:
+        result = host("step", port, *step_args, "-o", str(out / f"step{tag}_{method}.csv"),
+                      "--json", json_out=True) or {}
+    except DemoError as exc:
+        print(f"(the {method} step failed: {exc}; the motor is stopped and the demo goes on)")
+        host("stop", port)
+        return {"forced": forced, "failed": str(exc)}
     result["forced"] = forced
     return result
+
+
+def ran(measured: dict) -> list[str]:
+    """The methods whose step ran to the end (not skipped, not failed)."""
+    return [m for m, got in measured.items() if "skipped" not in got and "failed" not in got]
 
 
 def table(gains: dict, measured: dict) -> str:
@@ -173,12 +196,17 @@ def table(gains: dict, measured: dict) -> str:
         cells += [((f"{_fmt(hill[key])} / " if key in hill else "") + _fmt(row.get(key)))
                   .rjust(17) for key, _ in PREDICTED]
         mark = (" (forced)" if got.get("forced") else "") + (
+            f" (not run: {got['skipped']})" if "skipped" in got else "") + (
+            " (its step failed)" if "failed" in got else "") + (
             " * chosen" if method == gains["method"] else "")
         lines.append(f"{method:>18} " + " ".join(f"{c:>22}" for c in cells[:len(FIGURES)])
                      + " " + " ".join(cells[len(FIGURES):]) + mark)
-    best = min(measured, key=lambda m: measured[m].get("itae", float("inf")))
+    if not ran(measured):
+        lines.append("no method's step ran to the end")
+        return "\n".join(lines)
+    best = min(ran(measured), key=lambda m: measured[m].get("itae", float("inf")))
     lines.append(f"lowest measured ITAE: {best}")
-    if "firefly" in measured and best != "firefly":
+    if "firefly" in ran(measured) and best != "firefly":
         lines.append(f"firefly does not beat {best} on this step as measured: where the duty or "
                      "current limit binds, the step measures the actuator, which no linear model "
                      "predicts (docs/tuning.md)")
@@ -220,8 +248,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"ebike-tune demo: plant {args.plant}, output in {args.out}/")
     try:
         result = run_chain(args.plant, args.out, args.speed, args.rpm, small, wanted)
-        draw(args.out, result["gains"], sorted(set(result["measured"])
-                                               & set(result["small"]["measured"])))
+        draw(args.out, result["gains"], sorted(set(ran(result["measured"]))
+                                               & set(ran(result["small"]["measured"]))))
     except DemoError as exc:
         print(f"demo: {exc}", file=sys.stderr)
         return 1
