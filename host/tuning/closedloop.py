@@ -69,7 +69,7 @@ def current_headroom_duty(plant: DiscretePlant, accel_limit_rpm_per_s: float | N
 
 def simulate(plant: DiscretePlant, gains: loopconfig.SwarmGains, setpoint_q4,
              config: loopconfig.LoopConfig, step_rpm: float | None = None, record: bool = True,
-             compiled: bool = True, start: operating.OperatingPoint | None = None,
+             compiled: bool | None = None, start: operating.OperatingPoint | None = None,
              load_duty=None, headroom_duty: float = math.inf) -> metrics.LoopRun:
     """Run the loop for every gain set in ``gains`` over the setpoint sequence.
 
@@ -87,9 +87,10 @@ def simulate(plant: DiscretePlant, gains: loopconfig.SwarmGains, setpoint_q4,
         and its `metrics.StepMetrics` are measured as it runs (``metrics.LoopRun.metrics``).
     record : bool
         Keep the (T, N) traces; False saves their memory when only the metrics are wanted.
-    compiled : bool
+    compiled : bool, optional
         False runs the reference `kernels.loop` as plain Python, candidate by candidate (the
-        same results; for tests and the benchmark's baseline), as True does without numba.
+        same results; for tests and the benchmark's baseline), as True does without numba;
+        None lets `host.jit.compiled` decide from the run's size.
     start : operating.OperatingPoint, optional
         The steady state the run starts in (`operating.operating_point`); None: at rest.
     load_duty : float or array_like of float, optional
@@ -121,6 +122,8 @@ def simulate(plant: DiscretePlant, gains: loopconfig.SwarmGains, setpoint_q4,
         raise ValueError("headroom_duty must be > 0")
     args = _kernel_args(plant, gains, sp, n_sp, config, step_rpm, traces, start, load,
                         headroom_duty)
+    if compiled is None:
+        compiled = jit.compiled(steps * n)  # a few candidates: plain Python, numba not loaded
     if compiled and jit.COMPILED:
         kernels.lockstep(*args)
     else:  # in plain Python, candidate by candidate on Python numbers is the fastest

@@ -222,7 +222,8 @@ def closed_loop_stable(plant: DiscretePlant, ctl: ControllerTf, delay_samples: i
             + ctl.b[:, None] * pad[3])
     stable = np.zeros(char.shape[0], dtype=np.bool_)
     # without integral action the integrator's pole z = 1 cancels (it is not in the loop)
-    _schur_cohn(np.ascontiguousarray(char), np.asarray(ctl.ki_dt == 0), stable)
+    jit.call(_schur_cohn, char.size, np.ascontiguousarray(char), np.asarray(ctl.ki_dt == 0),
+             stable)
     return stable
 
 
@@ -234,7 +235,7 @@ def _schur_cohn(char, drop_one, stable):
     p = np.empty(width)
     scale = np.empty(width)
     for i in range(width):
-        scale[i] = _RHO ** -i
+        scale[i] = 1.0 / _power(_RHO, i)  # numba's _RHO ** -i; CPython's pow() differs
     for j in range(char.shape[0]):
         deg = width - 1
         for i in range(width):
@@ -246,6 +247,18 @@ def _schur_cohn(char, drop_one, stable):
         for i in range(deg + 1):  # |z| < rho  <=>  the roots of p(rho w) are in |w| < 1
             p[i] *= scale[i]
         stable[j] = _inside_unit_circle(p, deg)
+
+
+@jit.kernel
+def _power(x, n):
+    """``x ** n`` for ``n >= 0`` by repeated squaring, as numba computes it."""
+    r = 1.0
+    while n:
+        if n & 1:
+            r *= x
+        n >>= 1
+        x *= x
+    return r
 
 
 @jit.kernel
@@ -279,8 +292,8 @@ def margins(plant: DiscretePlant, ctl: ControllerTf, delay_samples: int,
         g_i, g_d = g_p / (z - 1.0), g_p * (z - 1.0) / (z - ctl.a)
     n = ctl.kp.size
     gm, pm, ms = np.empty(n), np.empty(n), np.empty(n)
-    _margins_kernel(g_p, g_i, g_d, np.asarray(ctl.kp, float), np.asarray(ctl.ki_dt, float),
-                    np.asarray(ctl.b, float), gm, pm, ms)
+    jit.call(_margins_kernel, n * g_p.size, g_p, g_i, g_d, np.asarray(ctl.kp, float),
+             np.asarray(ctl.ki_dt, float), np.asarray(ctl.b, float), gm, pm, ms)
     stable = closed_loop_stable(plant, ctl, delay_samples)
     return Margins(np.where(stable, gm, -np.inf), np.where(stable, pm, -np.inf), stable,
                    np.where(stable, ms, np.inf))
@@ -301,7 +314,7 @@ def duty_noise_gain(plant: DiscretePlant, ctl: ControllerTf, delay_samples: int)
     f_i, f_d, g = _noise_parts(plant, delay_samples, ctl.a)
     kp, ki, b = (np.ascontiguousarray(v, dtype=float) for v in (ctl.kp, ctl.ki_dt, ctl.b))
     gain = np.empty(kp.size)
-    _noise_kernel(f_i, f_d, g, kp, ki, b, gain)
+    jit.call(_noise_kernel, kp.size * g.size, f_i, f_d, g, kp, ki, b, gain)
     return np.where(closed_loop_stable(plant, ctl, delay_samples), gain, np.inf)
 
 
@@ -352,7 +365,8 @@ def _margins_kernel(g_p, g_i, g_d, kp, ki_dt, b, gm_db, pm_deg, ms):
             l1 = kp_j * g_p[k] + ki_j * g_i[k] + b_j * g_d[k]
             re[k], im[k] = l1.real, l1.imag
             mag[k] = l1.real * l1.real + l1.imag * l1.imag - 1.0  # |L|^2 - 1: no sqrt
-            closest = min(closest, (1.0 + l1.real) ** 2 + l1.imag * l1.imag)  # |1 + L|^2
+            r1 = 1.0 + l1.real
+            closest = min(closest, r1 * r1 + l1.imag * l1.imag)  # |1 + L|^2
         ms[j] = 1.0 / math.sqrt(closest)
         near[0] = False
         for k in range(1, points):

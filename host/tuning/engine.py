@@ -289,7 +289,8 @@ def _hill_figures(rpm: np.ndarray, hold_rpm: float, band_rpm: float, dt_s: float
         raise ValueError("a hill's figures need at least one sample")
     n = trace.shape[1]
     iae, peak, last = np.zeros(n), np.zeros(n), np.full(n, -1, dtype=np.int64)
-    _hill_kernel(trace, float(hold_rpm), float(band_rpm), measure, iae, peak, last)
+    jit.call(_hill_kernel, trace.size, trace, float(hold_rpm), float(band_rpm), measure, iae,
+             peak, last)
     recovery = np.where(last >= trace.shape[0] - 1, np.inf, (last + 1) * dt_s)
     return HillMetrics(iae * dt_s, peak, recovery)
 

@@ -10,6 +10,7 @@ import numpy as np
 
 from firmware.fixedpoint import DUTY_ONE, RPM_ONE
 from firmware.fixedpoint_host import duty_to_q27
+from host import jit
 from host.tuning import kernels
 from host.tuning.discrete import DiscretePlant
 from host.tuning.loopconfig import LoopConfig
@@ -49,8 +50,8 @@ def operating_point(plant: DiscretePlant, config: LoopConfig, rpm: float) -> Ope
                          f"(DC gain {dc_rpm_per_duty:.4g} rpm/duty), outside the loop's "
                          f"{lo / DUTY_ONE:.3g}..{hi / DUTY_ONE:.3g}")
     x = x_per_duty * (duty_q27 * _DUTY_LSB)
-    return OperatingPoint(float(rpm), x, int(kernels.quantise_q4(float(plant.c[0] @ x) * RPM_ONE)),
-                          duty_q27)
+    rpm_q4 = int(jit.plain(kernels.quantise_q4)(float(plant.c[0] @ x) * RPM_ONE))
+    return OperatingPoint(float(rpm), x, rpm_q4, duty_q27)
 
 
 def dc_gain(plant: DiscretePlant) -> float:

@@ -368,7 +368,7 @@ def test_kernel_as_plain_python_gives_the_compiled_results():
     kp, ki, kd = _random_gains(rng, 3)
     gains = loopconfig.swarm_gains(kp, ki, kd, config)
     sp = closedloop.step_setpoint_q4(300.0, 2.0, config)
-    fast = closedloop.simulate(plant, gains, sp, config, step_rpm=300.0)
+    fast = closedloop.simulate(plant, gains, sp, config, step_rpm=300.0, compiled=True)
     slow = closedloop.simulate(plant, gains, sp, config, step_rpm=300.0, compiled=False)
     assert np.array_equal(fast.duty_q27, slow.duty_q27)
     assert np.array_equal(fast.rpm, slow.rpm)
