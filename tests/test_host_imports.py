@@ -68,3 +68,16 @@ def test_the_engine_packages_import_nothing_of_the_commands():
     wrong = [f"{m} imports {d}" for m, deps in _graph().items() for d in deps
              if _package(d) in FORBIDDEN.get(_package(m) or "", set())]
     assert not wrong, wrong
+
+
+def test_only_the_emulators_command_imports_the_emulator():
+    # host flash knows an emulated board by its registry entry (host.board.registry), not by
+    # importing hil_sim: the emulator is a program the host talks to, like a board
+    users = set()
+    for path in HOST.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = ([node.module or ""] if isinstance(node, ast.ImportFrom)
+                     else [a.name for a in node.names] if isinstance(node, ast.Import) else [])
+            if any(n == "hil_sim" or n.startswith("hil_sim.") for n in names):
+                users.add(_module(path))
+    assert users == {"host.cli.sim"}, users

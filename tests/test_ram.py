@@ -105,7 +105,8 @@ def _board_frames(stdout: bytes) -> list[tuple[int, int, bytes]]:
 @pytest.fixture
 def board_dir(tmp_path):
     """The sil board's folder as `host flash` fills it for the emulator's interpreter."""
-    mpy, why_not = flash.choose_mpy(None, flash.emulator_mpy(), flash.mpy_cross_version())
+    mpy, why_not = flash.choose_mpy(None, flash.emulator_mpy(find_micropython()),
+                                   flash.mpy_cross_version())
     assert mpy, why_not  # the .py sources need ~150K here: compiled at boot (bench ram)
     flash.stage("sil", tmp_path, mpy)
     return tmp_path

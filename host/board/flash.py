@@ -11,8 +11,9 @@ force either.
 A running firmware disables Ctrl-C on its serial line (binary frames must not interrupt it),
 so mpremote cannot break in: the host first sends ``repl`` (the firmware stops the motor,
 turns Ctrl-C back on and leaves its loop); a board that does not answer a ping is taken to run
-something else, and mpremote connects directly.  An emulated board (`host.board.registry`) is
-flashed by copying into its board folder and power-cycling it.
+something else, and mpremote connects directly.  An emulated board is known by its entry in
+`host.board.registry` (its board folder, its interpreter): it is flashed by writing the staged
+tree into the folder and power-cycling it.
 """
 
 from __future__ import annotations
@@ -166,14 +167,15 @@ def choose_mpy(requested: bool | None, board_mpy: int | None,
     return True, ""
 
 
-def emulator_mpy() -> int | None:
-    """``sys.implementation._mpy`` of the interpreter the emulator runs the firmware in."""
-    from hil_sim.firmware_proc import FirmwareError, find_micropython
-
+def emulator_mpy(micropython: str) -> int | None:
+    """``sys.implementation._mpy`` of ``micropython``, the interpreter an emulator runs the
+    firmware in (`host.board.registry.Entry.micropython`); None if it does not say."""
+    if not micropython:
+        return None
     try:
-        proc = subprocess.run([find_micropython(), "-c", f"print({MPY_QUERY})"],
+        proc = subprocess.run([micropython, "-c", f"print({MPY_QUERY})"],
                               capture_output=True, text=True, timeout=PROBE_TIMEOUT_S)
-    except (FirmwareError, OSError, subprocess.TimeoutExpired):
+    except (OSError, subprocess.TimeoutExpired):
         return None
     return _int_line(proc.stdout) if proc.returncode == 0 else None
 
@@ -302,24 +304,39 @@ def heap_warning(port: str, free: int) -> str:
 
 def flash_emulator(entry, staged: Staged, port: str, baud: int,
                    timeout_s: float | None = None) -> None:
-    """Replace the board folder's firmware and main.py, power-cycle the emulated board, and
-    wait for its boot frame.
+    """Install ``staged`` in the emulated board's folder (`install`), power-cycle the board,
+    and wait for its boot frame.
 
     The emulator reboots between two control periods, after the signal: until then the old
     firmware still answers, so a ping could not tell the reboot has happened, and a command
     sent at once (``host push`` after ``host flash``) would be lost with the old firmware.
     """
-    from hil_sim import board_folder
-
     timeout_s = BOOT_TIMEOUT_S if timeout_s is None else timeout_s
     with linkmod.Link(port, baud) as lnk:  # listening before the reboot: its boot frame
         try:
-            board_folder.flash(entry.board_dir, staged.root / "firmware", staged.root / "main.py")
+            install(staged, entry.board_dir)
             entry.reboot()
         except (OSError, ProcessLookupError) as exc:
             raise HostError(f"cannot flash the emulator's folder {entry.board_dir}: {exc}") \
                 from exc
         _wait_for_boot(lnk, port, timeout_s)
+
+
+def install(staged: Staged, board_dir: pathlib.Path) -> None:
+    """Write ``staged`` into a board folder as `run_mpremote` writes it to a board: firmware/
+    replaced whole (copied aside first, so a full disk leaves the old one), main.py
+    overwritten, the rest (the saved gains) left alone."""
+    board_dir.mkdir(parents=True, exist_ok=True)
+    incoming = board_dir / ".firmware.new"
+    shutil.rmtree(incoming, ignore_errors=True)
+    try:
+        shutil.copytree(staged.root / "firmware", incoming)
+    except BaseException:
+        shutil.rmtree(incoming, ignore_errors=True)
+        raise
+    shutil.rmtree(board_dir / "firmware", ignore_errors=True)
+    incoming.rename(board_dir / "firmware")
+    shutil.copyfile(staged.root / "main.py", board_dir / "main.py")
 
 
 def _wait_for_boot(lnk: linkmod.Link, port: str, timeout_s: float) -> None:

@@ -4,11 +4,13 @@
 (``$XDG_RUNTIME_DIR/ebike-tune/``, else ``/tmp/ebike-tune-<uid>/``, mode 0700)::
 
     {"port": "/dev/pts/7", "board_dir": "/home/u/.cache/ebike-tune/sil-board", "pid": 4242,
-     "reboot_signal": "SIGUSR1"}
+     "reboot_signal": "SIGUSR1", "micropython": "/home/u/venv/bin/micropython"}
 
-and removes it on exit.  On SIGUSR1 the emulator power-cycles its board: the firmware process
-is killed and booted again from the board folder, which is what flashing a real board ends
-with.  A file whose pid is gone is stale: `lookup` removes it.
+and removes it on exit.  The entry is all a host tool knows of an emulated board: its flash
+is ``board_dir`` (``main.py`` and ``firmware/``, laid out as on a board), ``micropython`` the
+interpreter that runs it (which ``.mpy`` it reads).  On SIGUSR1 the emulator power-cycles its
+board: the firmware process is killed and booted again from the board folder, which is what
+flashing a real board ends with.  A file whose pid is gone is stale: `lookup` removes it.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ class Entry:
     port: str
     board_dir: pathlib.Path
     pid: int
+    micropython: str = ""  # "": not published
 
     def reboot(self) -> None:
         """Ask the emulator to power-cycle its board (ProcessLookupError if it is gone)."""
@@ -47,11 +50,13 @@ def _entry_path(port: str) -> pathlib.Path:
     return runtime_dir() / f"{name}.json"
 
 
-def publish(port: str, board_dir, pid: int | None = None) -> pathlib.Path:
-    """Announce that this process (or ``pid``) emulates a board on ``port``; the file written."""
+def publish(port: str, board_dir, pid: int | None = None, micropython: str = "") -> pathlib.Path:
+    """Announce that this process (or ``pid``) emulates a board on ``port`` in the
+    interpreter ``micropython``; the file written."""
     path = _entry_path(port)
     doc = {"port": os.path.realpath(port), "board_dir": str(pathlib.Path(board_dir).resolve()),
-           "pid": os.getpid() if pid is None else pid, "reboot_signal": REBOOT_SIGNAL.name}
+           "pid": os.getpid() if pid is None else pid, "reboot_signal": REBOOT_SIGNAL.name,
+           "micropython": micropython}
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".", suffix=".tmp")
     with os.fdopen(fd, "w") as f:
         json.dump(doc, f)
@@ -71,7 +76,8 @@ def lookup(port: str) -> Entry | None:
     path = _entry_path(port)
     try:
         doc = json.loads(path.read_text())
-        entry = Entry(doc["port"], pathlib.Path(doc["board_dir"]), int(doc["pid"]))
+        entry = Entry(doc["port"], pathlib.Path(doc["board_dir"]), int(doc["pid"]),
+                      str(doc.get("micropython", "")))
     except (OSError, ValueError, KeyError, TypeError):
         return None
     if entry.port != os.path.realpath(port) or not _alive(entry.pid):

@@ -41,7 +41,7 @@ def command(port: str, board: str, mpy: bool | None, yes: bool, baud: int) -> No
     target = "sil" if emulator else board
     with tempfile.TemporaryDirectory(prefix="ebike-flash-") as tmp:
         if emulator:
-            staged = _stage(target, Path(tmp), mpy, flash.emulator_mpy())
+            staged = _stage(target, Path(tmp), mpy, flash.emulator_mpy(emulator.micropython))
             flash.flash_emulator(emulator, staged, port, baud)
         else:
             released = flash.release(port, baud)

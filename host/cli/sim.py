@@ -97,7 +97,7 @@ def command(plant, params, realtime, speed, seed, board_dir, fresh, firmware_dir
     try:
         _open(sim)
         published = sim.port
-        registry.publish(published, sim.board_dir)  # so `host flash PORT` finds the folder
+        registry.publish(published, sim.board_dir, micropython=sim.fw.micropython)  # host flash
         click.echo(sim.port)
         sys.stdout.flush()
         _serve(sim, duration, warn_lag=realtime, reboots=reboots)

@@ -12,6 +12,7 @@ import sys
 import pytest
 
 from firmware import protocol as p
+from hil_sim.firmware_proc import find_micropython
 from host.board import flash, registry
 from host.errors import HostError
 from tests.hosttools import host, run
@@ -259,7 +260,7 @@ def test_flashing_the_emulator_writes_its_folder_and_power_cycles_it(tmp_path):
 
         previous = signal.signal(signal.SIGUSR1, power_cycle)
         try:
-            registry.publish(peer.path, board_dir)  # this process plays `host sim`
+            registry.publish(peer.path, board_dir, micropython=find_micropython())  # `host sim`
             r = run("flash", peer.path, "--yes")
         finally:
             signal.signal(signal.SIGUSR1, previous)
@@ -296,6 +297,8 @@ def test_registry_publish_lookup_and_stale_entries(tmp_path):
     assert oct(path.parent.stat().st_mode & 0o777) == "0o700"
     entry = registry.lookup(port)
     assert entry == registry.Entry(os.path.realpath(port), tmp_path.resolve(), os.getpid())
+    registry.publish(port, tmp_path, micropython="/opt/mp/micropython")
+    assert registry.lookup(port).micropython == "/opt/mp/micropython"
     dead = subprocess.Popen([sys.executable, "-c", "pass"])
     dead.wait()
     registry.publish(port, tmp_path, pid=dead.pid)
