@@ -6,11 +6,10 @@ the operating point an excitation, a step or a relay test starts from.
 
 A band alone is not steady: a loop with a slow mode (the paper's plant: a pole at -0.10 s^-1
 that a zero nearly cancels; a rider's 6 s time constant) creeps inside a 2 rpm band for tens of
-seconds, and a step measured from there carries the creep in its figures -- the 200 -> 210 rpm
-firefly step on the paper plant measured 10.6 % overshoot after a 1 s settle and 2.5 % after
-60 s (docs/paper-reproduction.md).  So the window's mean can be held to a tolerance of its own
-(``near_tol_rpm``, tighter than the band) and must not drift (``drift_rpm``: the means of its
-two halves).
+seconds, and a step measured from there carries the creep in its figures
+(docs/paper-reproduction.md shows how much).  So the window's mean can be held to a tolerance
+of its own (``near_tol_rpm``, tighter than the band) and must not drift (``drift_rpm``: the
+means of its two halves).
 """
 
 from __future__ import annotations

@@ -3,26 +3,20 @@
 The firmware excites open loop on duty (``TARGET_DUTY``), around the duty it runs at when the
 excitation starts, and refuses one that would clip.  So the motor is first brought to an
 operating point in closed loop: ``--setpoint-rpm``, or by default the speed at which the loop
-holds ``--duty`` (found from the measured steady states: a proportional guess, then secant
-steps, each held for up to 1 s).  The loop then holds it until it is steady for ``--settle-s``:
-the speed inside its band, its mean near the setpoint and not drifting by more than 0.1 % of
-the swing the excitation will cause (`host.board.settle`).  The board's untuned default gains are
-slow (an integral time of ~1.7 s on the bench, tens of seconds on the paper's plant and the
-road), and a log that starts in a creep puts the creep into the model: with a 1 s settle the
-bench's log started 3.8 rpm below its setpoint, the paper plant's 0.7 rpm, the road's 14 rpm
-mid-oscillation.  Then the
-excitation starts with the recording; the capture ends with it; the
-excitation is stopped and the setpoint set to 0 whatever happens.  The CSV is what
-``host identify`` reads; its header holds every excitation parameter.
+holds ``--duty`` (from the steady states it measures: a proportional guess, then secant steps,
+each held for up to 1 s).  The loop then holds it until it is steady for ``--settle-s``: the
+speed inside its band, its mean near the setpoint and not drifting by more than 0.1 % of the
+swing the excitation will cause (`host.board.settle`), because the board's untuned default
+gains are slow and a log that starts in a creep puts the creep into the model.  Then the
+excitation starts with the recording and the capture ends with it; the excitation is stopped
+and the setpoint set to 0 whatever happens.  The CSV is what ``host identify`` reads; its
+header holds every excitation parameter.
 
-Defaults for a hub motor on the bench (wheel lifted): PRBS of +-15 % duty around 40 %, bits of
-50 ms (under half the mechanical time constant, 0.13 s on the emulator's motor, and a few times
-the ~12 ms of actuation and hall-estimator delay), one full period of the longest sequence that
-fits in ``--seconds`` (60 s: order 10, 1023 bits, 51.2 s) -- a whole period has a flat spectrum.
-Measured on the emulator: DC gain within 0.1 % of the motor's, validation fit 97.7 %
-(docs/identification.md).  The same defaults identify the road (rider and bike, time constant
-~6 s: DC gain within 0.2 %, pole -0.161 s^-1) and the paper's plant (with ``host identify
---auto``: DC gain within 0.3 %, the slow pole and zero within 5 %) once the start is steady.
+The defaults are for a hub motor on the bench (wheel lifted): PRBS of +-15 % duty around 40 %,
+bits of 50 ms (under half the motor's mechanical time constant and a few times the actuation
+and hall-estimator delay), one full period of the longest sequence that fits in
+``--seconds`` (a whole period has a flat spectrum).  docs/identification.md gives what they
+identify on the emulator's bench motor, the road and the paper's plant.
 """
 
 from __future__ import annotations

@@ -162,8 +162,8 @@ def simulate(num, den, delay_samples: int, loop: Loop, setpoint_rpm: np.ndarray,
 
 def zoh(num, den, dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(A, B, C) of the strictly proper num/den under a zero-order hold at ``dt_s``, in the
-    controllable canonical form, by one matrix exponential (scipy's tf2ss and cont2discrete
-    cost ~20x more, and the search calls this at every evaluation)."""
+    controllable canonical form, by one matrix exponential (the search calls this at every
+    evaluation: scipy's tf2ss and cont2discrete are far slower)."""
     den = np.asarray(den, float)
     num = np.asarray(num, float)
     n = len(den) - 1
@@ -183,7 +183,7 @@ def zoh(num, den, dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 @jit.kernel
 def _expm(m, out):
     """exp(m) of a small matrix by scaling and squaring a 16-term Taylor series: loops, no
-    BLAS (whose threads spin on this machine's two cores: scipy's expm took ~20 ms here)."""
+    BLAS (whose threads spin on a busy machine's cores for a matrix this small)."""
     n = m.shape[0]
     norm = 0.0
     for i in range(n):

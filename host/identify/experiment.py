@@ -25,7 +25,7 @@ def prbs_run(seed: int, fs_hz: float = 200.0, duration_s: float = 60.0, clock_s:
     -------
     (t_s, duty, rpm) : ndarray
     """
-    from scipy import signal  # here only: importing it costs `host identify` ~0.4 s
+    from scipy import signal  # here only: `host identify` itself needs no scipy.signal
 
     rng = np.random.default_rng(seed)
     samples = int(round(duration_s * fs_hz))
