@@ -3,15 +3,14 @@ emulator and `host tune --method zn` on a model, each a fresh process, beside Py
 (`python -c pass`) measured in the same run.
 
 Runs are interleaved (pass, help, status, tune, pass, ...) so that a shared machine's load falls
-on every command alike; each figure is the median of ``RUNS``.  numba's cache is warm (one tune
-runs first): the start a user sees from the second run on.
+on every command alike; each figure is the median of ``RUNS``, after one tune has written the
+.pyc files: the start a user sees from the second run on.
 """
 
 from __future__ import annotations
 
 import os
 import pathlib
-import signal
 import statistics
 import subprocess
 import sys
@@ -19,6 +18,9 @@ import tempfile
 import time
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
+sys.path.append(str(ROOT / "tests"))  # `host sim` started and stopped as the tests do it
+from hosttools import sim  # noqa: E402
+
 RUNS = 7
 
 
@@ -46,33 +48,20 @@ def _model(folder: pathlib.Path) -> str:
 
 
 def run() -> dict:
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as tmp, sim("--fresh") as port:
         model = _model(pathlib.Path(tmp))
         gains = str(pathlib.Path(tmp) / "gains.json")
-        sim = subprocess.Popen([sys.executable, "-m", "host", "sim", "--fresh"], cwd=ROOT,
-                               stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-        try:
-            port = sim.stdout.readline().strip() if sim.stdout else ""
-            if not port.startswith("/dev/"):
-                raise RuntimeError("host sim printed no port")
-            commands = {
-                "python_pass": ["-c", "pass"],
-                "help": ["-m", "host", "--help"],
-                "status": ["-m", "host", "status", port],
-                "tune_zn": ["-m", "host", "tune", model, "--method", "zn", "-o", gains],
-            }
-            _wall_s(commands["tune_zn"])  # numba's cache and the .pyc files, once
-            times: dict[str, list[float]] = {name: [] for name in commands}
-            for _ in range(RUNS):
-                for name, args in commands.items():
-                    times[name].append(_wall_s(args))
-        finally:
-            sim.send_signal(signal.SIGINT)
-            try:
-                sim.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                sim.kill()
-                sim.wait()
+        commands = {
+            "python_pass": ["-c", "pass"],
+            "help": ["-m", "host", "--help"],
+            "status": ["-m", "host", "status", port],
+            "tune_zn": ["-m", "host", "tune", model, "--method", "zn", "-o", gains],
+        }
+        _wall_s(commands["tune_zn"])  # the .pyc files, once
+        times: dict[str, list[float]] = {name: [] for name in commands}
+        for _ in range(RUNS):
+            for name, args in commands.items():
+                times[name].append(_wall_s(args))
     median = {name: statistics.median(t) for name, t in times.items()}
     base = median["python_pass"]
     return {

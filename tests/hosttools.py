@@ -24,20 +24,27 @@ def host(*args: str, timeout: float = 30, stdin: str | None = None) -> subproces
 @contextlib.contextmanager
 def sim(*args: str):
     """`host sim ARGS` running as a user starts it; yields its pty, then ends it as Ctrl-C would
-    (killed if it does not end within 10 s)."""
+    (killed if it does not end within 10 s).  An exception from the body carries the
+    emulator's stderr as a note."""
     proc = subprocess.Popen([sys.executable, "-m", "host", "sim", *args], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    failed = None
     try:
         port = proc.stdout.readline().strip()
         assert port.startswith("/dev/"), proc.stderr.read()
         yield port
+    except BaseException as exc:
+        failed = exc
+        raise
     finally:
         proc.send_signal(signal.SIGINT)
         try:
-            proc.communicate(timeout=10)
+            err = proc.communicate(timeout=10)[1]
         except subprocess.TimeoutExpired:
             proc.kill()
-            proc.communicate()
+            err = proc.communicate()[1]
+        if failed is not None and err:
+            failed.add_note(f"host sim's stderr:\n{err.strip()}")
 
 
 def run(*args: str) -> SimpleNamespace:

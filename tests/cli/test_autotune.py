@@ -10,15 +10,12 @@ from __future__ import annotations
 
 import json
 import math
-import signal
-import subprocess
-import sys
 
 import pytest
 
 from firmware import protocol as p
 from host.files import gainsfile
-from tests.hosttools import ROOT, host, one_line_error, run
+from tests.hosttools import host, one_line_error, run, sim
 from tests.peer import Peer
 
 RATE_HZ = 1000
@@ -144,20 +141,8 @@ SIL_SPEED = 4
 @pytest.mark.parametrize("plant, seed", [("bench", 1), ("road", 2), ("paper", 3)])
 def test_defaults_work_against_the_real_firmware_on_every_plant(tmp_path, plant, seed):
     # `host sim` and `host autotune PORT` as a user types them, with every default
-    sim = subprocess.Popen([sys.executable, "-m", "host", "sim", "--fresh", "--speed",
-                            str(SIL_SPEED), "--plant", plant, "--seed", str(seed)], cwd=ROOT,
-                           stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        port = sim.stdout.readline().strip()
-        assert port.startswith("/dev/"), sim.stderr.read()
+    with sim("--fresh", "--speed", str(SIL_SPEED), "--plant", plant, "--seed", str(seed)) as port:
         r = host("autotune", port, "--json", "--csv", str(tmp_path / "relay.csv"), timeout=240)
-    finally:
-        sim.send_signal(signal.SIGINT)
-        try:
-            sim.communicate(timeout=10)
-        except subprocess.TimeoutExpired:
-            sim.kill()
-            sim.communicate()
     assert r.returncode == 0, r.stderr
     res = json.loads(r.stdout)
     board = res["board"]

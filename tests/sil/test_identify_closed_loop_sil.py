@@ -7,13 +7,12 @@ the board at rest."""
 from __future__ import annotations
 
 import json
-import signal
 import subprocess
 import sys
 import time
 
 import pytest
-from hosttools import ROOT, host
+from hosttools import ROOT, host, sim
 
 from hil_sim.motor import RPM_PER_RAD_S, Motor
 from host.files.runlog import read_run
@@ -22,30 +21,11 @@ SPEED = 4  # the host's 0.25 s heartbeat must land well inside the 2 s comm time
 R0, A = 150.0, 20.0
 
 
-def _sim(*args: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "host", "sim", "--fresh", "--speed",
-                             str(SPEED), *args], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-
-
-def _stop(sim: subprocess.Popen) -> str:
-    if sim.poll() is None:
-        sim.send_signal(signal.SIGINT)
-    try:
-        return sim.communicate(timeout=10)[1]
-    except subprocess.TimeoutExpired:
-        sim.kill()
-        return sim.communicate()[1]
-
-
 @pytest.fixture(scope="module")
 def bench(tmp_path_factory):
     """The port of one emulated bench motor, and the closed- and open-loop models of it."""
     out = tmp_path_factory.mktemp("bench")
-    sim = _sim("--plant", "bench", "--seed", "1")
-    try:
-        port = sim.stdout.readline().strip()
-        assert port.startswith("/dev/"), sim.stderr.read()
+    with sim("--fresh", "--speed", str(SPEED), "--plant", "bench", "--seed", "1") as port:
         runs = {}
         for name, extra in (("closed", ["--closed-loop", "--amplitude-rpm", str(A)]),
                             ("open", [])):
@@ -57,8 +37,6 @@ def bench(tmp_path_factory):
             assert ident.returncode == 0, ident.stderr
             runs[name] = (read_run(csv), json.loads(open(model).read()))
         yield port, runs
-    finally:
-        _stop(sim)
 
 
 def test_the_speed_stays_in_the_envelope_and_the_header_holds_the_loop(bench):
@@ -125,16 +103,11 @@ def test_on_the_road_slow_bits_find_the_true_gain(tmp_path):
     500 ms bits find the gain within 2 %."""
     from hil_sim.plants import make_plant
 
-    sim = _sim("--plant", "road", "--seed", "1")
-    try:
-        port = sim.stdout.readline().strip()
-        assert port.startswith("/dev/"), sim.stderr.read()
+    with sim("--fresh", "--speed", str(SPEED), "--plant", "road", "--seed", "1") as port:
         csv, model = str(tmp_path / "road.csv"), str(tmp_path / "road.json")
         r = host("excite", port, "--closed-loop", "--setpoint-rpm", "100", "--bit-ms", "500",
                  "--seconds", "64", "--settle-timeout-s", "240", "-o", csv, timeout=400)
         assert r.returncode == 0, r.stderr
-    finally:
-        _stop(sim)
     ident = host("identify", csv, "--poles", "2", "--zeros", "1", "-o", model, timeout=300)
     assert ident.returncode == 0, ident.stderr
     doc = json.loads(open(model).read())

@@ -6,12 +6,9 @@ gain, computed from its parameters, and its mechanical pole."""
 from __future__ import annotations
 
 import json
-import signal
-import subprocess
-import sys
 
 import pytest
-from hosttools import ROOT, host
+from hosttools import host, sim
 
 from hil_sim.motor import RPM_PER_RAD_S, Motor
 from host.files.runlog import read_run
@@ -21,35 +18,14 @@ from host.files.runlog import read_run
 SPEED = 4
 
 
-def _sim(*args: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "host", "sim", "--fresh", "--speed",
-                             str(SPEED), *args], cwd=ROOT, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
-
-
-def _stop(sim: subprocess.Popen) -> str:
-    if sim.poll() is None:
-        sim.send_signal(signal.SIGINT)
-    try:
-        return sim.communicate(timeout=10)[1]
-    except subprocess.TimeoutExpired:
-        sim.kill()
-        return sim.communicate()[1]
-
-
 @pytest.fixture(scope="module")
 def bench_run(tmp_path_factory):
     """(run log, model.json) of the default excitation and identification on the bench."""
     out = tmp_path_factory.mktemp("bench")
     run_csv, model = str(out / "run.csv"), str(out / "model.json")
-    sim = _sim("--plant", "bench", "--seed", "1")
-    try:
-        port = sim.stdout.readline().strip()
-        assert port.startswith("/dev/"), sim.stderr.read()
+    with sim("--fresh", "--speed", str(SPEED), "--plant", "bench", "--seed", "1") as port:
         excite = host("excite", port, "-o", run_csv, timeout=120)
-    finally:
-        sim_err = _stop(sim)
-    assert excite.returncode == 0, excite.stderr + sim_err
+        assert excite.returncode == 0, excite.stderr
     ident = host("identify", run_csv, "-o", model, "--json", timeout=60)
     assert ident.returncode == 0, ident.stderr
     return read_run(run_csv), json.loads(open(model).read())

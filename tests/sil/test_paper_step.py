@@ -19,13 +19,10 @@ quantum high (start_rpm 200.0625) measured 0.039-0.045 against 0.031 predicted, 
 from __future__ import annotations
 
 import json
-import signal
-import subprocess
-import sys
 
 import numpy as np
 import pytest
-from hosttools import ROOT, gains, host
+from hosttools import gains, host, sim
 
 from hil_sim import plants
 from host.files import gainsfile
@@ -51,13 +48,8 @@ def measured(tmp_path_factory):
     out = tmp_path_factory.mktemp("paper")
     path = str(out / "gains.json")
     gainsfile.write(path, gains(KP_Q23, KI_Q23, KD_Q23, gm_db=17.7, pm_deg=50.4))
-    sim = subprocess.Popen([sys.executable, "-m", "host", "sim", "--plant", "paper", "--fresh",
-                            "--speed", str(SPEED)], cwd=ROOT, stdout=subprocess.PIPE,
-                           stderr=subprocess.PIPE, text=True)
     steps = {}
-    try:
-        port = sim.stdout.readline().strip()
-        assert port.startswith("/dev/"), sim.stderr.read()
+    with sim("--plant", "paper", "--fresh", "--speed", str(SPEED)) as port:
         pushed = host("push", port, path)
         assert pushed.returncode == 0, pushed.stderr
         step = ("step", port, "--from-rpm", str(R0), "--rpm", str(R1), "--seconds",
@@ -68,12 +60,6 @@ def measured(tmp_path_factory):
             r = host(*step, *extra, "-o", str(out / f"{len(steps)}.csv"), timeout=120)
             assert r.returncode == 0, r.stderr
             steps[name] = json.loads(r.stdout)
-    finally:
-        sim.send_signal(signal.SIGINT)
-        try:
-            sim.communicate(timeout=10)
-        except subprocess.TimeoutExpired:
-            sim.kill()
     return steps
 
 
