@@ -184,11 +184,12 @@ def test_dashboard_errors_are_one_line(tmp_path):
         signal.signal(signal.SIGTERM, previous)
 
 
-# In a fresh interpreter, as `host dashboard` runs: the Predictor's step and trial, then how
-# many numba functions this process compiled or loaded (none: the worker did it all).
+# In a fresh interpreter, as `host dashboard` runs: the Predictor's warm-up, step and trial,
+# then whether this process imported numba or ran any of the tuner's loop as plain Python
+# (`host.jit` counts that work): neither, the worker did it all.
 _OWNER = """
-import gc, json
-import numba
+import json, sys
+from host import jit
 from host.board import dashboard
 from tests.hosttools import gains, paper_model
 p = dashboard.Predictor()
@@ -198,15 +199,15 @@ try:
     margins, figures = p.trial(paper_model(), gains(), (20000, 90000, 300), 200.0, 210.0, 1.0)
 finally:
     p.close()
-kernels = [o for o in gc.get_objects() if isinstance(o, numba.core.dispatcher.Dispatcher)]
-print(json.dumps({"kernels": len(kernels), "compiled": sum(bool(k.signatures) for k in kernels),
+print(json.dumps({"numba": "numba" in sys.modules, "plain_work": jit._plain_work,
                   "rpm": w.tolist(), "itae": figures["itae"]}))
 """
 
 
 def test_the_predictions_compile_nothing_in_the_process_that_owns_the_port():
     """The dashboard's process serves the board (its heartbeats keep the motor's comm timeout
-    fed): the tuner's loop is compiled and run in the Predictor's worker, never in it."""
+    fed): the tuner's loop runs in the Predictor's worker, plain or compiled, never in it
+    (a long session's predictions outgrow `host.jit`'s plain budget and would compile)."""
     import subprocess
     import sys
 
@@ -216,7 +217,7 @@ def test_the_predictions_compile_nothing_in_the_process_that_owns_the_port():
                           text=True, timeout=120)
     assert done.returncode == 0, done.stderr
     out = json.loads(done.stdout)
-    assert out["kernels"] > 0 and out["compiled"] == 0, out
+    assert not out["numba"] and out["plain_work"] == 0, out
     _, expect = dashboard.predict(paper_model(), gains(), 200.0, 210.0, 1.0)
     assert out["rpm"] == pytest.approx(list(expect), abs=0)
     _, figures = trial.predict(paper_model(), gains(), (20000, 90000, 300), 200.0, 210.0, 1.0)
