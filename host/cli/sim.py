@@ -138,9 +138,13 @@ def _open(sim) -> None:
 
     try:
         sim.start()
+        # the port is named once the firmware has run its first period, as a board answers
+        # once booted: its interpreter's start (seconds on a loaded machine) is not the host's
+        # 3 tries of 0.3 s; a firmware that crashes or hangs there ends the period too
+        sim.wait_until(2 * sim.period_us * 1e-6, timeout_s=60)  # the first period's reply
     except FolderBusy as exc:
         raise HostError(f"{exc}: use --board-dir or --fresh") from exc
-    except (FirmwareError, OSError) as exc:  # OSError: no main.py to flash, no pty
+    except (FirmwareError, OSError, RuntimeError) as exc:  # OSError: no main.py, no pty
         raise HostError(f"cannot start the emulator: {exc}") from exc
 
 

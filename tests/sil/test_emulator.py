@@ -285,6 +285,21 @@ def make_firmware(tmp_path) -> Path:
     return fw
 
 
+def test_host_sim_names_its_port_once_the_firmware_runs(tmp_path):
+    """A board answers once it has booted; `host sim` prints its port only then, so a command
+    typed at once is answered however long the interpreter takes to start (here a firmware
+    that sleeps 3 s first; a loaded machine's start-up made `host serve`'s hello fail)."""
+    from hosttools import sim
+
+    fw = make_firmware(tmp_path)
+    (fw / "main.py").write_text("import time\ntime.sleep(3)\n" + (fw / "main.py").read_text())
+    with sim("--fresh", "--firmware", str(fw)) as port:
+        with serial.Serial(port, 115200, timeout=0.5) as line:
+            line.write(b"Q")  # the test App echoes it at once
+            echoed = line.read_until(b"Q")
+    assert echoed.endswith(b"Q"), echoed
+
+
 def test_host_sim_prints_the_port_first_and_stops_on_sigint(tmp_path):
     cmd = [sys.executable, "-m", "host", "sim", "--fresh", "--firmware",
            str(make_firmware(tmp_path))]
