@@ -101,16 +101,25 @@ def _problem(plant: Plant = PLANTS["motor"]) -> engine.Problem:
     return engine.Problem(discrete_plant, config, setpoint_rpm=plant.setpoint_rpm)
 
 
+def ride_model(plant: Plant):
+    """``plant`` as `host tune` reads a model: its dead time the plant's delay beyond the
+    loop's one period."""
+    from firmware.config import Config
+    from host.tuning import plant as tplant
+
+    return tplant.Model(np.asarray(plant.num, float), np.asarray(plant.den, float), "bench",
+                        dead_time_s=(plant.delay_samples - 1) / Config.rate_hz)
+
+
 def ride_problem(plant: Plant = PLANTS["motor"]) -> engine.Problem:
     """The problem `host tune MODEL.json` searches by default for ``plant`` (the ride at half
-    the speed at full duty, the hall estimator's noise, the SIMC/AMIGO reference), built as
-    `host.cli.tune` builds it: its dead time the plant's delay beyond the loop's one period."""
+    the speed at full duty, the hall estimator's noise, the SIMC/AMIGO reference and starts),
+    built as `host.cli.tune` builds it from `ride_model`."""
     from firmware.config import Config
     from host.tuning import choice
     from host.tuning import plant as tplant
 
-    model = tplant.Model(np.asarray(plant.num, float), np.asarray(plant.den, float), "bench",
-                         dead_time_s=(plant.delay_samples - 1) / Config.rate_hz)
+    model = ride_model(plant)
     config = loopconfig.LoopConfig()
     ride = tplant.ride(model, -0.05, None, Config.pole_pairs, Config.hall_n_avg, 20.0, None)
     problem = tplant.problem(model, "ride", None, 10.0, config, 10.0, None,
@@ -285,6 +294,35 @@ def _reliability(tag: str, problem: engine.Problem) -> dict:
     return out
 
 
+RIDE_SEEDS = range(20)
+RIDE_OFF_PERCENT = 1.0  # "off": more than this above the best cost any seed found
+
+
+def ride_reliability(tag: str, plant: Plant, seeds=RIDE_SEEDS) -> dict:
+    """`host tune MODEL.json`'s search (`ride_problem`, `engine.search`: the ride objective,
+    bounds widened as it widens them) over ``seeds``: median, 90th percentile and worst cost
+    over the median, how many seeds end more than RIDE_OFF_PERCENT above the best any found,
+    evaluations and CPU per search."""
+    problem = ride_problem(plant)
+    engine.search(problem, seed=0)  # warm: compiled kernels, the first call apart
+    costs, cpu, evaluations = [], [], []
+    for seed in seeds:
+        c0 = time.process_time()
+        found = engine.search(problem, seed=seed)
+        cpu.append(time.process_time() - c0)
+        costs.append(found.result.cost)
+        evaluations.append(found.result.evaluations)
+    median, best = statistics.median(costs), min(costs)
+    off = sum(c > best * (1 + RIDE_OFF_PERCENT / 100) for c in costs)
+    return {f"{tag}_ride_median_cost_{len(costs)}_seeds": round(median, 6),
+            f"{tag}_ride_best_cost": round(best, 6),
+            f"{tag}_ride_p90_over_median_percent": round(100 * (_p90(costs) / median - 1), 3),
+            f"{tag}_ride_worst_over_median_percent": round(100 * (max(costs) / median - 1), 3),
+            f"{tag}_ride_seeds_off_best_by_1_percent": int(off),
+            f"{tag}_ride_evaluations_max": int(max(evaluations)),
+            f"{tag}_ride_search_cpu_median_s": round(statistics.median(cpu), 4)}
+
+
 def _timing(problem: engine.Problem) -> dict:
     """`host tune`'s search and the paper's single run, warm, alternately (median of
     WARM_RUNS each; wall and CPU time, the machine being shared)."""
@@ -384,6 +422,7 @@ def run() -> dict:
         raw_units_last_improvement(s) for s in SEEDS]
     for tag, plant in PLANTS.items():
         out.update(_reliability(tag, _problem(plant)))
+        out.update(ride_reliability(tag, plant))
     out["plants"] = {tag: {"num": [float(v) for v in p.num], "den": [float(v) for v in p.den],
                            "setpoint_rpm": p.setpoint_rpm, "delay_samples": p.delay_samples}
                      for tag, p in PLANTS.items()}
@@ -442,7 +481,12 @@ def write_docs(results_path: pathlib.Path) -> None:
 
 
 if __name__ == "__main__":
+    if sys.argv[1:] == ["ride"]:  # the ride's reliability on the plants settings are chosen on
+        for tag, plant in TUNING_PLANTS.items():
+            print(json.dumps(ride_reliability(tag, plant)), flush=True)
+        raise SystemExit(0)
     if sys.argv[1:] != ["docs"]:
-        raise SystemExit("usage: python -m bench.bench_tune docs  (docs/tuning.md's table from "
-                         "bench/results.json; `python -m bench tune` runs the benchmark)")
+        raise SystemExit("usage: python -m bench.bench_tune docs|ride  (docs: docs/tuning.md's "
+                         "table from bench/results.json; ride: the ride's reliability on "
+                         "TUNING_PLANTS; `python -m bench tune` runs the benchmark)")
     write_docs(pathlib.Path(__file__).resolve().parent / "results.json")
