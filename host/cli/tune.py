@@ -228,7 +228,7 @@ def _run_methods(problem, model, method, bounds, seed, runs, relay, quiet):
             results = {k: engine.evaluate(problem, v.gains, record=True, full=True)
                        for k, v in results.items()}  # the same figures, costs with reference
         if method in ("firefly", "all"):
-            settings = firefly.Settings()
+            settings = engine.search_settings(problem)
             found = {}
             with click.progressbar(length=runs * settings.progress_steps, label="firefly",
                                    file=None if not quiet else _Null()) as bar:

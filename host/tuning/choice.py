@@ -21,13 +21,16 @@ def baseline_gains(problem: engine.Problem, model: plant.Model) -> dict[str, lis
 
 def with_reference(problem: engine.Problem, results: dict) -> engine.Problem:
     """The ride problem with its reference: the best step ITAE and the best hill IAE among the
-    SIMC and AMIGO sets that meet the hard limits (each may come from another set)."""
+    SIMC and AMIGO sets that meet the hard limits (each may come from another set); those
+    sets are also where the search starts (`engine.Ride.starts`)."""
     ok = [results[k] for k in BASELINES if k in results and results[k].feasible[0]]
     if not ok:
         return problem
     ref = (min(float(e.metrics.itae[0]) for e in ok),
            min(float(e.hill.iae_rpm_s[0]) for e in ok))
-    return dataclasses.replace(problem, ride=dataclasses.replace(problem.ride, reference=ref))
+    starts = tuple(tuple(float(v) for v in e.gains[0]) for e in ok)
+    return dataclasses.replace(problem, ride=dataclasses.replace(problem.ride, reference=ref,
+                                                                 starts=starts))
 
 
 def choose(problem, results) -> str | None:

@@ -70,13 +70,16 @@ class Ride:
     """The ride scenario: a hill of ``hill_duty`` at the plant's input from t = 0, the speed
     measurement's noise (std ``noise_rpm`` per control period), the weights, and the
     ``reference`` (step ITAE, hill IAE in rpm s) that the search must match or beat on both
-    (the best qualifying textbook set's; None: none)."""
+    (the best qualifying textbook set's; None: none), and the gain sets (kp, ki, kd) the
+    search starts from beside its random ones, ``starts`` (the qualifying textbook sets: the
+    cost has a basin at the reference's edge and another, often a PID's, elsewhere)."""
 
     hill_duty: float = -0.05
     noise_rpm: float = 0.0
     hill_weight: float = HILL_WEIGHT
     noise_weight: float = NOISE_WEIGHT
     reference: tuple[float, float] | None = None
+    starts: tuple[tuple[float, float, float], ...] = ()
 
 
 def hall_noise_rpm(rpm: float, pole_pairs: int, n_avg: int, edge_jitter_us: float) -> float:
@@ -390,18 +393,35 @@ _WIDEN = 10.0
 _NAMES = ("kp", "ki", "kd")
 
 
+# The ride's search: six swarms of nine, each from the given starts (`ride_starts`) and six
+# random fireflies, then the default's DE step.  The ride's cost on some plants has a broad PI
+# plateau beside a narrow curved PID valley walled off by the Ms limit (docs/tuning.md, "The
+# ride's basins"); more, smaller swarms, each with the textbook sets, reach the valley from
+# every seed where three of seventeen often did not.
+RIDE_SETTINGS = firefly.Settings(starts=6, n_fireflies=9)
+
+
+def search_settings(problem: Problem) -> firefly.Settings:
+    """The search `host tune` runs on ``problem``: `RIDE_SETTINGS` for the ride, else the
+    default (`firefly.Settings()`)."""
+    return RIDE_SETTINGS if problem.objective == "ride" else firefly.Settings()
+
+
 def search(problem: Problem, bounds: firefly.Bounds | None = None,
            settings: firefly.Settings | None = None, seed: int | None = 0,
            progress: Callable[[int, int], None] | None = None,
            max_widen: int = 3) -> Search:
     """`tune_firefly`, then again with a bound widened x10 wherever the optimum lands on one
     (up to ``max_widen`` times; never past the firmware's range), so that the bounds do not
-    decide the answer.  Given ``bounds`` are the user's and are kept as they are."""
+    decide the answer.  Given ``bounds`` are the user's and are kept as they are; no
+    ``settings``: `search_settings`; the ride's search also starts from `ride_starts`."""
     b = default_bounds(problem) if bounds is None else bounds
+    settings = search_settings(problem) if settings is None else settings
     widened: list[str] = []
     top = _GAIN_MAX * (1.0 - 1e-6)
+    starts = ride_starts(problem)
     for attempt in range(max_widen + 1):
-        result = tune_firefly(problem, b, settings, seed, progress)
+        result = tune_firefly(problem, b, settings, seed, progress, starts)
         if bounds is not None or attempt == max_widen:
             break
         unit = b.to_unit(result.gains[None, :])[0]
@@ -419,10 +439,26 @@ def search(problem: Problem, bounds: firefly.Bounds | None = None,
     return Search(result, b, tuple(widened))
 
 
+def ride_starts(problem: Problem) -> np.ndarray | None:
+    """The ride search's given starts: ``problem.ride.starts`` and Ziegler–Nichols' PID (a
+    high-gain PID, so the PID's basin is searched even when no qualifying rule is a PID);
+    None for the paper's objectives, which start at random only."""
+    if problem.objective != "ride":
+        return None
+    sets = [list(g) for g in problem.ride.starts]
+    ult, z = ziegler_nichols(problem)
+    if ult.finite:
+        sets.append([z.kp, z.ki, z.kd])
+    return np.array(sets, float).reshape(-1, 3)
+
+
 def tune_firefly(problem: Problem, bounds: firefly.Bounds | None = None,
                  settings: firefly.Settings | None = None, seed: int | None = 0,
-                 progress: Callable[[int, int], None] | None = None) -> firefly.Result:
-    """Firefly search of the penalised objective on the fixed-point loop."""
+                 progress: Callable[[int, int], None] | None = None,
+                 starts: np.ndarray | None = None) -> firefly.Result:
+    """Firefly search of the penalised objective on the fixed-point loop, from ``starts``
+    (gain sets, rows) beside its random fireflies (`firefly.minimise`)."""
     b = default_bounds(problem) if bounds is None else bounds
     settings = firefly.Settings() if settings is None else settings
-    return firefly.minimise(lambda g: evaluate(problem, g).cost, b, settings, seed, progress)
+    return firefly.minimise(lambda g: evaluate(problem, g).cost, b, settings, seed, progress,
+                            starts)

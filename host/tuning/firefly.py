@@ -174,7 +174,8 @@ class Result:
 
 def minimise(cost: Callable[[np.ndarray], np.ndarray], bounds: Bounds,
              settings: Settings | None = None, seed: int | None = 0,
-             progress: Callable[[int, int], None] | None = None) -> Result:
+             progress: Callable[[int, int], None] | None = None,
+             given: np.ndarray | None = None) -> Result:
     """Minimise ``cost`` (gains of shape (N, d) -> costs (N,)) over ``bounds``.
 
     ``settings.starts`` swarms run side by side (one call of ``cost`` per generation for all
@@ -183,7 +184,10 @@ def minimise(cost: Callable[[np.ndarray], np.ndarray], bounds: Bounds,
     ``default_rng(seed)``, so the first of ``starts`` swarms is the single run of the same
     swarm settings).
     ``progress(done, total)`` is called after each generation's and each polish step's
-    evaluation.
+    evaluation.  ``given`` gain sets (rows; clipped to the bounds; at most ``n_fireflies``) take
+    the place of the first random fireflies of every swarm, so that each swarm searches from
+    known sets (the textbook rules') as well as from random ones; the random streams are
+    drawn as without them.
     """
     settings = Settings() if settings is None else settings
     n, dims = settings.n_fireflies, bounds.lower.size
@@ -193,6 +197,9 @@ def minimise(cost: Callable[[np.ndarray], np.ndarray], bounds: Bounds,
     rngs = [np.random.default_rng(seed)] + [
         np.random.default_rng(child) for child in np.random.SeedSequence(seed).spawn(starts - 1)]
     x = np.stack([rng.random((n, dims)) for rng in rngs])  # Yang's uniform random start
+    if given is not None and len(given):
+        unit = bounds.to_unit(np.atleast_2d(given))[:n]
+        x[:, :len(unit)] = unit
     costs = _evaluate(cost, bounds, x.reshape(-1, dims)).reshape(starts, n)
     evaluations = x.shape[0] * n
     best_x, best_c = _best(x, costs)
