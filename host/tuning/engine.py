@@ -72,7 +72,8 @@ class Ride:
     ``reference`` (step ITAE, hill IAE in rpm s) that the search must match or beat on both
     (the best qualifying textbook set's; None: none), and the gain sets (kp, ki, kd) the
     search starts from beside its random ones, ``starts`` (the qualifying textbook sets: the
-    cost has a basin at the reference's edge and another, often a PID's, elsewhere)."""
+    ride's cost can have a broad PI plateau and a narrow PID valley that the Ms limit walls
+    apart, docs/tuning.md)."""
 
     hill_duty: float = -0.05
     noise_rpm: float = 0.0
