@@ -8,6 +8,10 @@
   evaluations, time per search.  The settings were chosen on TUNING_PLANTS and TUNING_SEEDS,
   which are not reported here; `docs_table` is docs/tuning.md's table of them
   (``python -m bench.bench_tune docs`` writes it there from bench/results.json);
+* the ride's reliability (`ride_reliability`): on every plant of PLANTS, seeds 0-19,
+  `host tune MODEL.json`'s own search (`ride_problem`, `engine.search`): median, 90th
+  percentile and worst over the median, seeds more than 1 % above the best, evaluations, CPU
+  per search (``python -m bench.bench_tune ride`` prints the same on TUNING_PLANTS);
 * timing (`_timing`): `host tune`'s own search (`ride_problem`, `engine.search`: the ride
   objective, as `host tune MODEL.json` runs it), the default search and one Table 1 run
   (50 fireflies x (50 + 1) generations = 2 550 evaluations) on the motor
