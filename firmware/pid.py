@@ -15,6 +15,10 @@ Parallel form C(s) = Kp + Ki/s + Kd*s/(Tf*s + 1), discretised at the control rat
 * Anti-windup by clamping (conditional integration) plus an integrator clamp
   to the output range: after any saturation, u leaves the limit on the first
   step the error changes sign.
+* Gain scheduling: `stage` also takes a `firmware.schedule.Schedule`; while one is in force,
+  each step picks its grid entry for the slewed setpoint r[k] (or for ``sched_hold_q4`` when
+  that is >= 0: a test holds the entry of its operating point) and swaps the entry's
+  coefficients in, bumplessly as above, before e[k] is formed.
 * Every intermediate stays inside +-2**30 (32-bit MicroPython small ints), for
   every input and every gain that `set_gains` accepts: docs/firmware.md has the
   bounds.  P and D are clamped at +-2 x full duty, where u saturates anyway.
@@ -154,6 +158,8 @@ class Pid:
         self.rate_hz = rate_hz
         self.d_filter_hz = d_filter_hz
         self._c = step_coefficients(0, 0, 0, rate_hz, d_filter_hz)  # in force; checks the rates
+        self.schedule = None  # the Schedule in force (its entry is self._c), None: one gain set
+        self.sched_hold_q4 = -1  # >= 0: schedule by this speed instead of the slewed setpoint
         self._i_q27 = out_min_q27
         self._slew_q12 = slew_step_q12(slew_rpm_per_s, rate_hz)  # setpoint slew, rider comfort
         self.slew_rpm_per_s = slew_rpm_per_s
@@ -173,15 +179,30 @@ class Pid:
         """
         self._staged = step_coefficients(kp_q23, ki_q23, kd_q23, self.rate_hz, self.d_filter_hz)
 
-    def stage(self, coefficients):
-        """Stage a tuple made earlier by `step_coefficients` (a revert): one store, no
-        allocation, so the control step may call it; applied by the next `step`."""
-        self._staged = coefficients
+    def stage(self, gains):
+        """Stage a tuple made earlier by `step_coefficients` (a revert), or a Schedule (a table:
+        `firmware/schedule.py`): one store, no allocation, so the control step may call it;
+        applied by the next `step`, which clears the schedule for a tuple."""
+        self._staged = gains
+
+    def source(self):
+        """What runs (or is staged for the next step): a coefficient tuple or a Schedule."""
+        g = self._staged
+        if g is None:
+            g = self.schedule if self.schedule is not None else self._c
+        return g
 
     def gains_q23(self):
-        """The gains in force (or staged for the next step): (kp_q23, ki_q23, kd_q23)."""
-        g = self._staged or self._c
+        """The gains in force (or staged for the next step): (kp_q23, ki_q23, kd_q23); under a
+        schedule, those of its entry for the present scheduling speed."""
+        g = self.source()
+        if not isinstance(g, tuple):
+            g = g.pick(self._sched_q4())
         return g[0], g[1], g[2]
+
+    def _sched_q4(self):
+        h = self.sched_hold_q4
+        return h if h >= 0 else (self._sp_q12 + _SP_ROUND) >> _SP_SHIFT
 
     def _apply(self, g):
         e = self._e_q4  # move the change of P into I, so u does not jump
@@ -219,8 +240,14 @@ class Pid:
 
     def step(self, setpoint_q4, rpm_q4):
         """One control period: setpoint and measured speed (rpm_q4) -> duty_q27."""
-        if self._staged is not None:
-            self._apply(self._staged)
+        g = self._staged
+        if g is not None:
+            if isinstance(g, tuple):
+                self.schedule = None
+                self._apply(g)
+            else:
+                self.schedule = g  # its entry is swapped in below
+                self._staged = None
         if rpm_q4 > RPM_MAX_Q4:
             rpm_q4 = RPM_MAX_Q4
         elif rpm_q4 < -RPM_MAX_Q4:
@@ -239,7 +266,13 @@ class Pid:
         else:
             sp = target
         self._sp_q12 = sp
-        e = ((sp + _SP_ROUND) >> _SP_SHIFT) - rpm_q4
+        r = (sp + _SP_ROUND) >> _SP_SHIFT
+        if self.schedule is not None:
+            h = self.sched_hold_q4
+            g = self.schedule.pick(h if h >= 0 else r)
+            if g is not self._c:
+                self._apply(g)
+        e = r - rpm_q4
         self._e_q4 = e
 
         c = self._c
