@@ -9,7 +9,8 @@
                         "overshoot_percent", "steady_state_error", "itae", "iae",
                         "peak_duty", "gain_margin_db", "phase_margin_deg",
                         "ms", "hill_iae_rpm_s", "hill_max_dev_rpm", "hill_recovery_s",
-                        "duty_noise"}}}
+                        "duty_noise"}},
+     "schedule": {"by": "setpoint", "points": [{"rpm", "kp_q23", "ki_q23", "kd_q23"}, ...]}}
 
 The q23 integers are what the board runs; ``kp``/``ki``/``kd`` are exactly ``q23 / 2**23``.
 ``rate_hz`` ... ``duty_slew_pct_per_s`` are the loop they were tuned on, in the units of
@@ -36,8 +37,9 @@ from firmware.config import Config as FirmwareConfig
 from firmware.config import duty_limits_q27
 from firmware.failsafe import Failsafe
 from firmware.fixedpoint import DUTY_ONE, GAIN_Q, RPM_MAX_Q4
-from firmware.fixedpoint_host import gain_to_q23
+from firmware.fixedpoint_host import gain_to_q23, rpm_to_q4
 from firmware.pid import coefficients, filter_tf_us, period_us
+from firmware.schedule import check as check_table
 from host.errors import HostError
 from host.files.atomic import atomic_write_text
 from host.files.readfile import JSON_MAX_BYTES, loads_json, read_bytes
@@ -54,6 +56,9 @@ _INFINITE_OK = MARGIN_FIELDS + ("ms",)
 _INFINITIES = {"inf": math.inf, "-inf": -math.inf}
 _DUTY_FIELDS = ("duty_max_pct", "duty_slew_pct_per_s")
 _OBJECTIVE_FIELDS = ("name", "horizon_s", "setpoint_rpm", "units")
+SCHEDULE_BY = ("setpoint",)
+_POINT_FIELDS = ("rpm", "kp_q23", "ki_q23", "kd_q23")
+POINTS_MIN, POINTS_MAX = 2, 8
 
 
 @dataclass(frozen=True)
@@ -71,6 +76,7 @@ class Gains:
     methods: dict = field(default_factory=dict)
     duty_max_pct: int | None = FirmwareConfig.duty_max_pct
     duty_slew_pct_per_s: int | None = FirmwareConfig.duty_slew_pct_per_s
+    schedule: dict | None = None
 
     @property
     def kp(self) -> float:
@@ -85,8 +91,11 @@ class Gains:
         return self.kd_q23 / (1 << GAIN_Q)
 
     def to_json(self) -> dict:
-        """The document; the duty limit and slew are left out where not recorded (None)."""
+        """The document; the duty limit and slew, and the schedule, are left out where not
+        recorded (None)."""
         doc = self._doc()
+        if self.schedule is not None:
+            doc["schedule"] = self.schedule
         return {k: v for k, v in doc.items() if v is not None or k not in _DUTY_FIELDS}
 
     def _doc(self) -> dict:
@@ -137,7 +146,16 @@ def read(path: str | os.PathLike[str]) -> Gains:
     methods = {name: _margins_from_json(row) for name, row in doc["methods"].items()}
     return Gains(doc["kp_q23"], doc["ki_q23"], doc["kd_q23"], doc["method"], doc["rate_hz"],
                  doc["d_filter_hz"], doc["objective"], doc["model_sha256"], methods,
-                 doc.get("duty_max_pct"), doc.get("duty_slew_pct_per_s"))
+                 doc.get("duty_max_pct"), doc.get("duty_slew_pct_per_s"), doc.get("schedule"))
+
+
+def table(gains: Gains) -> tuple[tuple[int, int, int, int], ...] | None:
+    """The schedule's points as the board takes them, ``(rpm_q4, kp_q23, ki_q23, kd_q23)``
+    (`firmware.schedule`), or None for a file without one."""
+    if gains.schedule is None:
+        return None
+    return tuple((rpm_to_q4(pt["rpm"]), pt["kp_q23"], pt["ki_q23"], pt["kd_q23"])
+                 for pt in gains.schedule["points"])
 
 
 def _reject_constant(name: str):
@@ -171,6 +189,35 @@ def _validate(doc) -> None:
         raise HostError("methods must be an object holding the chosen method")
     for name, row in methods.items():
         _validate_method(name, row)
+    if "schedule" in doc:
+        _validate_schedule(doc["schedule"], doc["rate_hz"], doc["d_filter_hz"])
+
+
+def _validate_schedule(sched, rate_hz: int, d_filter_hz: int) -> None:
+    if not isinstance(sched, dict) or sched.get("by") not in SCHEDULE_BY:
+        by = " or ".join(f'"{b}"' for b in SCHEDULE_BY)
+        raise HostError(f'schedule must be an object with "by": {by}')
+    points = sched.get("points")
+    if not isinstance(points, list) or not POINTS_MIN <= len(points) <= POINTS_MAX:
+        raise HostError(f"schedule points must be a list of {POINTS_MIN} to {POINTS_MAX} points")
+    for i, pt in enumerate(points):
+        if not isinstance(pt, dict) or any(k not in pt for k in _POINT_FIELDS):
+            raise HostError(f"schedule point {i} must hold {', '.join(_POINT_FIELDS)}")
+        if not _is_number(pt["rpm"]) or not 0 <= pt["rpm"] < (RPM_MAX_Q4 + 1) / 16:
+            raise HostError(f"schedule point {i}: rpm must be a number from 0 to below 2048")
+        for key in _POINT_FIELDS[1:]:
+            if not _is_int(pt[key]):
+                raise HostError(f"schedule point {i}: {key} must be an integer")
+    bad = check_table([(rpm_to_q4(pt["rpm"]), pt["kp_q23"], pt["ki_q23"], pt["kd_q23"])
+                       for pt in points], rate_hz, d_filter_hz)
+    if bad is not None:
+        i, f = bad
+        if f == 0:
+            raise HostError(f"schedule point {i}: rpm {points[i]['rpm']} is not above the "
+                            f"point before it (rounded to 1/16 rpm)")
+        key = _POINT_FIELDS[f]
+        raise HostError(f"schedule point {i}: the firmware would refuse {key} "
+                        f"{points[i][key]} at {rate_hz} Hz and a {d_filter_hz} Hz filter")
 
 
 def _validate_objective(obj) -> None:
