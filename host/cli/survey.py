@@ -24,9 +24,7 @@ from firmware import protocol_host as protocol
 from host.board import capture, experiments, motion, setpoint_excite, settle
 from host.board import link as linkmod
 from host.errors import HostError
-
-FORMAT = "ebike-tune-survey"
-VERSION = 1
+from host.files.surveyfile import FORMAT, VERSION
 
 
 def parse_speeds(text: str) -> list[float]:

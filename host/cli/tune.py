@@ -14,30 +14,19 @@ import dataclasses
 import json
 import math
 from pathlib import Path
-from typing import NamedTuple
 
 import click
-import numpy as np
 
 from firmware.config import Config as FirmwareConfig
 from firmware.fixedpoint import DUTY_ONE
-from firmware.fixedpoint_host import gain_to_q23
+from host.cli.tune_methods import FireflyRuns, load_model
+from host.cli.tune_methods import check_gate as _check_gate
+from host.cli.tune_methods import gains_doc as _gains_doc
+from host.cli.tune_methods import limits_text as _limits_text
+from host.cli.tune_methods import run_methods as _run_methods
 from host.errors import HostError
 from host.files import gainsfile
-from host.tuning import choice, engine, firefly, limits, loopconfig, objectives, plant, zn
-
-
-def load_model(path: str) -> plant.Model:
-    """Read model.json through `host.files.modelfile` (its one parser: it checks ``dead_time_s``,
-    0 in files that do not hold it) and hash the file."""
-    from host.files import modelfile
-    from host.files.readfile import JSON_MAX_BYTES, read_bytes, sha256_hex
-
-    read_bytes(path, "model file", JSON_MAX_BYTES)  # a FIFO or a huge file: refused as a model file
-    model = modelfile.read_model(path)
-    return plant.Model(np.asarray(model.num, float), np.asarray(model.den, float),
-                       sha256_hex(path), float(model.operating_point_rpm),
-                       float(model.dead_time_s), modelfile.gate_refusal(model, path))
+from host.tuning import choice, firefly, limits, loopconfig, objectives, plant, zn
 
 
 def predict(model_path: str, gains: gainsfile.Gains, q23: tuple[int, int, int],
@@ -49,14 +38,6 @@ def predict(model_path: str, gains: gainsfile.Gains, q23: tuple[int, int, int],
         return trial.predict(load_model(model_path), gains, q23, from_rpm, to_rpm, horizon_s)
     except ValueError as exc:
         raise HostError(f"cannot predict the trial on {model_path}: {exc}") from exc
-
-
-def _check_gate(model: plant.Model, force: bool) -> None:
-    """Refuse a model that failed `host identify`'s fit gate unless ``force`` (then warn)."""
-    if model.gate_refusal and not force:
-        raise HostError(f"{model.gate_refusal}; --force tunes it anyway")
-    if model.gate_refusal:
-        click.echo(f"host: warning: {model.gate_refusal}", err=True)
 
 
 def _parse_bounds(text: str | None) -> firefly.Bounds | None:
@@ -93,7 +74,10 @@ def _parse_relay(text: str | None) -> zn.Ultimate | None:
 
 
 @click.command(name="tune")
-@click.argument("model_path", metavar="MODEL.json")
+@click.argument("model_path", metavar="MODEL.json", required=False)
+@click.option("--schedule", "survey_path", default=None,
+              help="A survey.json of `host survey` instead of MODEL.json: tune each speed, "
+                   "write a gain table by speed when it pays (docs/tuning.md).")
 @click.option("--method", type=click.Choice(("zn", "rules", "firefly", "all")), default="all",
               show_default=True, help="zn: Ziegler–Nichols; rules: SIMC and AMIGO.")
 @click.option("--objective", type=click.Choice(tuple(objectives.OBJECTIVES)), default="ride",
@@ -147,22 +131,44 @@ def _parse_relay(text: str | None) -> zn.Ultimate | None:
 @click.option("--plot", "plot_path", default=None, help="Write the step responses (PNG).")
 @click.option("--json", "as_json", is_flag=True, help="Print gains.json to stdout.")
 @click.option("--force", is_flag=True, help="Tune a model that failed identify's fit gate.")
-def command(model_path, method, objective, setpoint_rpm, from_rpm, horizon_s, max_ms,
+def command(model_path, survey_path, method, objective, setpoint_rpm, from_rpm, horizon_s, max_ms,
             hill_duty, noise_rpm, pole_pairs, hall_avg, edge_jitter_us, relay_text, seed, runs,
             rate_hz, d_filter_hz, duty_max_pct, duty_slew_pct_per_s, accel_limit, delay_samples,
             bounds_text, max_overshoot, out_path, plot_path, as_json, force):
-    """Tune the speed PID for MODEL.json on the firmware's fixed-point loop."""
+    """Tune the speed PID for MODEL.json (or each speed of --schedule SURVEY.json) on the
+    firmware's fixed-point loop."""
     bounds = _parse_bounds(bounds_text)
     relay = _parse_relay(relay_text)
-    model = load_model(model_path)
-    _check_gate(model, force)
     if delay_samples < 0:
         raise HostError("--delay must be >= 0 (delay_samples)")
-    plant_delay = int(round(model.dead_time_s * rate_hz))
     config = loopconfig.LoopConfig(rate_hz=rate_hz, d_filter_hz=d_filter_hz,
                                    delay_samples=delay_samples,
                                    duty_max_pct=duty_max_pct,
                                    duty_slew_pct_per_s=duty_slew_pct_per_s)
+    if survey_path is not None or model_path is None:
+        given = {"MODEL.json": model_path, "--objective": objective != "ride" or None,
+                 "--method": method != "all" or None, "--setpoint": setpoint_rpm,
+                 "--from-rpm": from_rpm, "--relay": relay, "--plot": plot_path,
+                 "--accel-limit-rpm-per-s": accel_limit}
+        if survey_path is None:
+            raise HostError("tune: give MODEL.json, or --schedule SURVEY.json")
+        clash = [k for k, v in given.items() if v is not None]
+        if clash:
+            raise HostError(f"--schedule tunes the ride at each surveyed speed: it takes no "
+                            f"{', '.join(clash)}")
+        from host.cli import tune_schedule
+
+        opts = tune_schedule.Options(horizon_s, max_ms, hill_duty, noise_rpm, pole_pairs,
+                                     hall_avg, edge_jitter_us, seed, runs, config,
+                                     delay_samples, bounds, max_overshoot, force, as_json)
+        gains, report = tune_schedule.run(survey_path, opts)
+        if out_path:
+            gainsfile.write(out_path, gains)
+        click.echo(json.dumps(gains.to_json(), indent=2) if as_json else "\n".join(report))
+        return
+    model = load_model(model_path)
+    _check_gate(model, force)
+    plant_delay = int(round(model.dead_time_s * rate_hz))
     ride = plant.ride(model, hill_duty, noise_rpm, pole_pairs, hall_avg, edge_jitter_us, from_rpm)
     problem = plant.problem(model, objective, setpoint_rpm, horizon_s, config, max_overshoot,
                             from_rpm, max_ms, ride, plant_delay)
@@ -190,103 +196,6 @@ def command(model_path, method, objective, setpoint_rpm, from_rpm, horizon_s, ma
     if best is None:
         raise HostError(f"no gain set meets the hard limits ({_limits_text(problem)}): "
                         "nothing chosen, no gains written")
-
-
-def _limits_text(problem: engine.Problem) -> str:
-    lim = problem.limits
-    return (f"Ms <= {lim.max_ms:g}, GM >= {lim.min_gain_margin_db:g} dB, PM >= "
-            f"{lim.min_phase_margin_deg:g} deg, the step settles within "
-            f"{problem.horizon_s:g} s")
-
-
-class FireflyRuns(NamedTuple):
-    """The firefly's runs: cost per seed, and the seed whose gains were kept (lowest cost)."""
-
-    costs: dict[int, float]
-    kept_seed: int
-
-
-def _run_methods(problem, model, method, bounds, seed, runs, relay, quiet):
-    """The problem as scored (the ride's with its reference), each method's evaluation, the
-    firefly's `FireflyRuns` (None without it) and the bounds it widened."""
-    results, ff_runs, widened = {}, None, ()
-    sets: dict[str, list[float]] = {}
-    try:
-        if method in ("zn", "all"):
-            for name, rule in (("zn", "pid"), ("zn-some-overshoot", "pid-some-overshoot")):
-                _, z = engine.ziegler_nichols(problem, rule)
-                sets[name] = [z.kp, z.ki, z.kd]
-        if relay is not None:
-            z = zn.tune(relay, "pid")
-            sets["relay-zn"] = [z.kp, z.ki, z.kd]
-        if method in ("rules", "all") or (method == "firefly" and problem.objective == "ride"):
-            sets.update(choice.baseline_gains(problem, model))
-        results = {k: engine.evaluate(problem, [g], record=True, full=True)
-                   for k, g in sets.items()}
-        if problem.objective == "ride":
-            problem = choice.with_reference(problem, results)
-            results = {k: engine.evaluate(problem, v.gains, record=True, full=True)
-                       for k, v in results.items()}  # the same figures, costs with reference
-        if method in ("firefly", "all"):
-            settings = firefly.Settings()
-            found = {}
-            with click.progressbar(length=runs * (settings.generations + 1), label="firefly",
-                                   file=None if not quiet else _Null()) as bar:
-                for s in range(seed, seed + runs):
-                    found[s] = engine.search(problem, bounds, settings, s,
-                                             progress=lambda done, total: bar.update(1))
-            costs = {s: r.result.cost for s, r in found.items()}
-            ff_runs = FireflyRuns(costs, min(costs, key=costs.get))
-            kept = found[ff_runs.kept_seed]
-            widened = kept.widened
-            results["firefly"] = engine.evaluate(problem, kept.result.gains[None, :],
-                                                 record=True, full=True)
-    except ValueError as exc:
-        raise HostError(f"cannot tune: {exc}") from exc
-    if method == "firefly" and problem.objective == "ride":
-        results = {k: v for k, v in results.items() if k == "firefly" or k in choice.BASELINES}
-    return problem, results, ff_runs, widened
-
-
-class _Null:
-    def write(self, _):
-        return 0
-
-    def flush(self):
-        pass
-
-
-def _gains_doc(problem, results, best, sha, ff_runs: FireflyRuns | None, widened,
-               plant_delay) -> gainsfile.Gains:
-    methods = {}
-    for name, ev in results.items():
-        row = ev.row(0)
-        methods[name] = {k: row[k] for k in gainsfile.METHOD_FIELDS + gainsfile.RIDE_FIELDS}
-    q = [gain_to_q23(g) for g in results[best].gains[0]]
-    objective = {"name": problem.objective, "horizon_s": problem.horizon_s,
-                 "setpoint_rpm": problem.setpoint_rpm, "from_rpm": problem.from_rpm,
-                 "units": objectives.OBJECTIVES[problem.objective],
-                 "max_ms": problem.limits.max_ms,
-                 "min_gain_margin_db": problem.limits.min_gain_margin_db,
-                 "min_phase_margin_deg": problem.limits.min_phase_margin_deg,
-                 "hill_duty": problem.ride.hill_duty, "noise_rpm": problem.ride.noise_rpm,
-                 "plant_delay_samples": plant_delay,
-                 "loop_delay_samples": problem.config.delay_samples}
-    if problem.accel_limit_rpm_per_s is not None:
-        objective["accel_limit_rpm_per_s"] = problem.accel_limit_rpm_per_s
-    if problem.objective == "ride":
-        objective.update(hill_weight=problem.ride.hill_weight,
-                         noise_weight=problem.ride.noise_weight)
-        if problem.ride.reference is not None:
-            objective.update(reference_itae=problem.ride.reference[0],
-                             reference_hill_iae_rpm_s=problem.ride.reference[1],
-                             behind_rules=choice.beats_rules(results, best))
-    if ff_runs:  # which firefly run the gains are, so that `host tune --seed` repeats it
-        objective.update(firefly_seed=ff_runs.kept_seed, firefly_runs=len(ff_runs.costs),
-                         widened_bounds=list(widened))
-    c = problem.config
-    return gainsfile.Gains(int(q[0]), int(q[1]), int(q[2]), best, c.rate_hz, c.d_filter_hz,
-                           objective, sha, methods, c.duty_max_pct, c.duty_slew_pct_per_s)
 
 
 def _missed(problem, ev) -> str:

@@ -70,7 +70,8 @@ def current_headroom_duty(plant: DiscretePlant, accel_limit_rpm_per_s: float | N
 def simulate(plant: DiscretePlant, gains: loopconfig.SwarmGains, setpoint_q4,
              config: loopconfig.LoopConfig, step_rpm: float | None = None, record: bool = True,
              compiled: bool = True, start: operating.OperatingPoint | None = None,
-             load_duty=None, headroom_duty: float = math.inf) -> metrics.LoopRun:
+             load_duty=None, headroom_duty: float = math.inf,
+             schedule=None) -> metrics.LoopRun:
     """Run the loop for every gain set in ``gains`` over the setpoint sequence.
 
     Parameters
@@ -99,6 +100,11 @@ def simulate(plant: DiscretePlant, gains: loopconfig.SwarmGains, setpoint_q4,
     headroom_duty : float
         The power stage's current limit (`current_headroom_duty`): the plant's input (duty
         and load) is at most its speed over the DC gain plus this.  inf: no limit.
+    schedule : array_like of int, optional
+        A gain schedule run as the firmware runs it (`kernels.run_candidate`): (steps per
+        segment, number of points, the points' rpm_q4...) of `firmware.schedule`'s table;
+        ``gains`` are then its grid's entries, in order, and the run is one candidate, on the
+        reference driver (`kernels.scheduled`, compiled when numba is).
     """
     if abs(plant.dt_s - config.dt_s) > 1e-12:
         raise ValueError("the plant was discretised at another rate than the loop's")
@@ -108,6 +114,14 @@ def simulate(plant: DiscretePlant, gains: loopconfig.SwarmGains, setpoint_q4,
     config.firmware_pid()  # validates the configuration like the board would
     config.firmware_output()
     sp = np.asarray(setpoint_q4, dtype=np.int64)
+    grid = np.zeros(0, dtype=np.int64)
+    sched = np.asarray([] if schedule is None else schedule, dtype=np.int64)
+    if schedule is not None:
+        k, points = int(sched[0]), int(sched[1])
+        if not (points >= 2 and sched.size == 2 + points and gains.size == (points - 1) * k + 1):
+            raise ValueError("a schedule needs its table and one gain set per grid entry")
+        grid = gains.packed()
+        gains = _first(gains)
     steps, n = sp.shape[0], gains.size
     n_sp = 1 if sp.ndim == 1 else sp.shape[1]
     if n_sp not in (1, n):
@@ -121,11 +135,16 @@ def simulate(plant: DiscretePlant, gains: loopconfig.SwarmGains, setpoint_q4,
         raise ValueError("headroom_duty must be > 0")
     args = _kernel_args(plant, gains, sp, n_sp, config, step_rpm, traces, start, load,
                         headroom_duty)
-    if compiled and jit.COMPILED:
+    if compiled and jit.COMPILED and schedule is None:
         kernels.lockstep(*args)
-    else:  # in plain Python, candidate by candidate on Python numbers is the fastest
-        args = [a.tolist() for a in args]  # Python ints and floats, not numpy scalars
+    elif compiled and jit.COMPILED:
+        kernels.scheduled(*args, grid, sched)
+    elif schedule is None:  # in plain Python, candidate by candidate on Python numbers is
+        args = [a.tolist() for a in args]  # the fastest: Python ints and floats, not numpy's
         jit.plain(kernels.loop)(*args)
+    else:
+        args = [a.tolist() for a in args]
+        jit.plain(kernels.scheduled)(*args, grid.tolist(), sched.tolist())
     rpm, meas, duty, table = (np.asarray(a) for a in args[6:10])
     figures = (metrics.StepMetrics.from_table(table.reshape(n, kernels.METRICS)) if step_rpm
                else None)
@@ -135,6 +154,12 @@ def simulate(plant: DiscretePlant, gains: loopconfig.SwarmGains, setpoint_q4,
                            meas.reshape(shape).astype(np.int64, copy=False) if record else None,
                            duty.reshape(shape).astype(np.int64, copy=False) if record else None,
                            config, figures)
+
+
+def _first(gains: loopconfig.SwarmGains) -> loopconfig.SwarmGains:
+    """The first of ``gains`` alone (a schedule's run: one candidate)."""
+    return loopconfig.SwarmGains(
+        **{f: (v[:1] if isinstance(v, np.ndarray) else v) for f, v in vars(gains).items()})
 
 
 def _kernel_args(plant, gains, sp, n_sp, config, step_rpm, traces, start, load,

@@ -227,17 +227,26 @@ def evaluate(problem: Problem, gains: np.ndarray, record: bool = False,
         gain = discrete.duty_noise_gain(problem.plant, ctl, problem.config.delay_samples)
         noise = np.full_like(gain, np.inf)
         np.multiply(problem.ride.noise_rpm, gain, out=noise, where=np.isfinite(gain))
-    if ride:
-        drop = operating.dc_gain(problem.plant) * abs(problem.ride.hill_duty)
-        base = (m.itae + problem.ride.hill_weight * hill.iae_rpm_s / drop
+    cost, feasible = score(problem, m, mg, hill, noise)
+    return Evaluation(q / _Q23, m, mg, cost, run, hill, noise, feasible,
+                      hill_run if record else None)
+
+
+def score(problem: Problem, m: metrics.StepMetrics, mg: discrete.Margins,
+          hill: HillMetrics | None, noise: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """(the penalised cost, where every hard limit holds) of figures already measured: the
+    objective (the ride's with its reference) times the constraints' and hard limits'
+    penalties; inf where the closed loop is unstable."""
+    if problem.objective == "ride":
+        base = (m.itae + problem.ride.hill_weight * hill.iae_rpm_s
+                / (operating.dc_gain(problem.plant) * abs(problem.ride.hill_duty))
                 + problem.ride.noise_weight * noise)
         cost = base * _penalty(m, mg, problem) * _reference_penalty(m, hill, problem)
     else:
         cost = m.objective(problem.objective) * _penalty(m, mg, problem)
     misses = _hard_misses(m, mg, problem)
     cost = cost * (1.0 + _HARD_WEIGHT * misses)  # 1 where there are no limits
-    return Evaluation(q / _Q23, m, mg, np.where(mg.stable, cost, np.inf), run, hill, noise,
-                      mg.stable & (misses == 0), hill_run if record else None)
+    return np.where(mg.stable, cost, np.inf), mg.stable & (misses == 0)
 
 
 def _hill(problem: Problem, sg: loopconfig.SwarmGains,

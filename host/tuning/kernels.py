@@ -27,6 +27,7 @@ _POLE_MASK = (1 << POLE_Q) - 1
 COEFS = 8  # per candidate: kp, ki_step, ki_shift, ki_round, kd_step, e_lim_p, e_lim_i, dy_lim
 _SETTLE_BAND = 0.02  # settling: inside +-2 % of the step
 METRICS = 10  # StepMetrics' fields, in order: one table row per candidate
+_NO_SCHEDULE = np.zeros(0, dtype=np.int64)  # `run_candidate`'s grid and table: none
 
 
 @jit.kernel
@@ -36,16 +37,33 @@ def loop(a, b, c, sp_q4, coef, cfg, rpm_out, meas_out, duty_out, table, x, pendi
     n = len(coef) // COEFS
     for j in range(n):
         run_candidate(j, n, a, b, c, sp_q4, coef, cfg, rpm_out, meas_out, duty_out, table, x,
-                      pending, rt[0], rt[1], rt[2], load, rt[3], rt[4])
+                      pending, rt[0], rt[1], rt[2], load, rt[3], rt[4], _NO_SCHEDULE,
+                      _NO_SCHEDULE)
+
+
+@jit.kernel
+def scheduled(a, b, c, sp_q4, coef, cfg, rpm_out, meas_out, duty_out, table, x, pending, rt,
+              load, grid, sched):
+    """`loop`'s one candidate run under the gain schedule ``sched`` with its ``grid``
+    (`run_candidate`)."""
+    run_candidate(0, 1, a, b, c, sp_q4, coef, cfg, rpm_out, meas_out, duty_out, table, x,
+                  pending, rt[0], rt[1], rt[2], load, rt[3], rt[4], grid, sched)
 
 
 @jit.kernel
 def run_candidate(j, n, a, b, c, sp_q4, coef, cfg, rpm_out, meas_out, duty_out, table, x,
-                  pending, step_rpm, dt_s, from_rpm, load, inv_gain, headroom):
+                  pending, step_rpm, dt_s, from_rpm, load, inv_gain, headroom, grid, sched):
     """Candidate ``j`` from its start (rest, or steady at ``from_rpm``): plant, quantised and
     delayed measurement, `pid_step`, `output`, the load added before the plant, the power
     stage's current limit (``headroom`` over ``rpm * inv_gain``); figures of the step to
-    ``step_rpm``."""
+    ``step_rpm``.
+
+    With a schedule (``sched`` not empty: `schedule_index`'s table; ``grid`` each entry's
+    `COEFS` integers), the candidate's own coefficients are ignored: as `firmware.pid.Pid.step`
+    under a `firmware.schedule.Schedule`, each step picks the entry for its slewed setpoint
+    and, when it changes, moves the change of P into I (`Pid._apply`, with the last step's
+    error) before the step.  The start has the start speed's entry in force.
+    """
     steps, delay, lo, hi, n_sp, duty_slew = cfg[0], cfg[1], cfg[2], cfg[3], cfg[6], cfg[7]
     order = len(b)
     xo = 2 * j * order  # this candidate's plant state, then its scratch copy
@@ -61,6 +79,10 @@ def run_candidate(j, n, a, b, c, sp_q4, coef, cfg, rpm_out, meas_out, duty_out, 
     step_size = step_rpm - from_rpm if measure else 1.0
     acc = track_start()
     o = j * COEFS
+    scheduled = len(sched) > 0
+    at = schedule_index(sched, start_q4) if scheduled else 0
+    if scheduled:
+        o, coef = at * COEFS, grid
     coef_j = (coef[o], coef[o + 1], coef[o + 2], coef[o + 3], coef[o + 4], coef[o + 5],
               coef[o + 6], coef[o + 7])
     slot = 0  # pending[po + slot] is read now and refilled, so it is read again `slots` later
@@ -73,6 +95,20 @@ def run_candidate(j, n, a, b, c, sp_q4, coef, cfg, rpm_out, meas_out, duty_out, 
             taken_q4)
         y_q4 = pending[po + slot]
         slot = slot + 1 if slot + 1 < slots else 0
+        if scheduled:
+            nxt = schedule_index(sched, (slewed(sp_q12, sp_q4[k * n_sp + sp_col], cfg[5])
+                                         + _SP_ROUND) >> SP_SHIFT)
+            if nxt != at:  # Pid._apply: the change of P into I, at the last step's error
+                e = ((sp_q12 + _SP_ROUND) >> SP_SHIFT) - prev_q4
+                lim = coef_j[5]
+                i_q27 += coef_j[0] * (lim if e > lim else -lim if e < -lim else e)
+                o = nxt * COEFS
+                coef_j = (grid[o], grid[o + 1], grid[o + 2], grid[o + 3], grid[o + 4],
+                          grid[o + 5], grid[o + 6], grid[o + 7])
+                lim = coef_j[5]
+                i_q27 -= coef_j[0] * (lim if e > lim else -lim if e < -lim else e)
+                i_q27 = hi if i_q27 > hi else lo if i_q27 < lo else i_q27
+                at = nxt
         request, sp_q12, prev_q4, d_q27, i_q27 = pid_step(
             coef_j, cfg[4], cfg[5], lo, hi, sp_q12, prev_q4, d_q27, i_q27,
             sp_q4[k * n_sp + sp_col], y_q4)
@@ -215,6 +251,36 @@ def plant_step(a, b, x, xo, order, duty):
         x[xo + order + i] = s + b[i] * duty
     for i in range(order):
         x[xo + i] = x[xo + order + i]
+
+
+@jit.kernel
+def schedule_index(sched, x_q4):
+    """`firmware.schedule.index` on ``sched`` = (steps per segment, points, their rpm_q4...):
+    the grid entry for the scheduling speed ``x_q4``."""
+    k, n = sched[0], sched[1]
+    if x_q4 <= sched[2]:
+        return 0
+    if x_q4 >= sched[1 + n]:
+        return (n - 1) * k
+    j = 0
+    while x_q4 >= sched[3 + j]:
+        j += 1
+    r = sched[2 + j]
+    d = sched[3 + j] - r
+    return j * k + ((x_q4 - r) * 2 * k + d) // (2 * d)
+
+
+@jit.kernel
+def slewed(sp_q12, setpoint_q4, slew):
+    """The slewed setpoint (rpm_q12) `pid_step` moves ``sp_q12`` to for ``setpoint_q4``."""
+    setpoint_q4 = RPM_MAX_Q4 if setpoint_q4 > RPM_MAX_Q4 else -RPM_MAX_Q4 if (
+        setpoint_q4 < -RPM_MAX_Q4) else setpoint_q4
+    target = setpoint_q4 << SP_SHIFT
+    if slew > 0 and target - sp_q12 > slew:
+        return sp_q12 + slew
+    if slew > 0 and sp_q12 - target > slew:
+        return sp_q12 - slew
+    return target
 
 
 @jit.kernel

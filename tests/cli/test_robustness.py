@@ -365,7 +365,8 @@ OUTPUT_RECIPES = {
 }
 # path or text options that name no file the command writes
 INPUT_OPTIONS = {("push", "--method"), ("sim", "--set"), ("sim", "--firmware"),
-                 ("tune", "--bounds"), ("tune", "--relay"), ("trial", "--method"),
+                 ("tune", "--bounds"), ("tune", "--relay"), ("tune", "--schedule"),
+                 ("trial", "--method"),
                  ("trial", "--model"), ("dashboard", "--model"), ("dashboard", "--gains"),
                  ("push", "--model"), ("step", "--model"), ("survey", "--speeds")}
 # outputs written only from a running page (the dashboard's record button:

@@ -1,0 +1,222 @@
+"""Gain scheduling by speed: the single set that serves every surveyed speed, the schedule
+scored on the board's scheduled loop, and the rule that says whether the schedule pays.
+
+A survey gives one model per speed; `host tune --schedule` tunes each for the ride at its own
+speed (the table's points) and, here, searches the one gain set best over all of them
+(`single_search`: the sum over speeds of the ride cost relative to that speed's own best).
+`compare` scores both at every surveyed speed, on that speed's model, and between each pair
+of neighbours, on both neighbours' models (the plant there lies between them): the ride's
+small step and hill from that operating point, with the schedule run as the firmware runs it
+(`firmware.schedule`'s grid, selected by the slewed setpoint in `kernels.pid_step`'s loop).
+`decide` applies the rule of docs/tuning.md ("When a schedule pays").
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from host.tuning import closedloop, engine, firefly, loopconfig, metrics
+
+MARGIN = 0.10  # the schedule pays if 10 % better on a figure somewhere ...
+TOLERANCE = 0.05  # ... and nowhere more than 5 % worse on any
+FIGURES = ("itae", "hill_iae_rpm_s", "duty_noise")  # the ride's: the step, the hill, the buzz
+_RPM_LSB = 1.0 / 16.0  # the speed's resolution (rpm_q4)
+NOISE_FLOOR = 0.005  # duty std: half a percent of duty is no difference
+
+
+@dataclass(frozen=True)
+class Point:
+    """A table point: the speed (rpm) and the gains tuned for it there (q23), with the method
+    that gave them."""
+
+    rpm: float
+    q23: tuple[int, int, int]
+    method: str
+
+
+@dataclass(frozen=True)
+class Figures:
+    """One gain set (or the schedule) at one operating point on one model: the step's ITAE
+    (s^2 of e/r), the hill's IAE (rpm s), Ms, the duty noise (std) and whether every hard
+    limit holds (margins and Ms of the gains in force there; the step settles)."""
+
+    itae: float
+    hill_iae_rpm_s: float
+    ms: float
+    duty_noise: float
+    feasible: bool
+
+
+@dataclass(frozen=True)
+class Row:
+    """One row of the comparison: the operating point (rpm), the surveyed speed whose model
+    it was scored on, whether it is a surveyed speed or between two, the step's size (rpm)
+    and the figures."""
+
+    rpm: float
+    model_rpm: float
+    between: bool
+    step_rpm: float
+    single: Figures
+    schedule: Figures
+
+    def floor(self, key: str) -> float:
+        """The smallest difference of figure ``key`` that counts: what the board's speed
+        resolution (1/16 rpm) makes of an error held for the first second -- ITAE of e/r
+        (1/16)/r x 1/2 s^2, hill IAE 1/16 rpm s -- and `NOISE_FLOOR` of duty std."""
+        if key == "itae":
+            return _RPM_LSB / self.step_rpm * 0.5
+        return _RPM_LSB * 1.0 if key == "hill_iae_rpm_s" else NOISE_FLOOR
+
+    def change(self, key: str) -> float:
+        """schedule / single - 1 for figure ``key``; 0 where the difference is under
+        `floor`."""
+        a, b = getattr(self.schedule, key), getattr(self.single, key)
+        if not (math.isfinite(a) and math.isfinite(b)):
+            return 0.0 if a == b else math.inf if a > b else -1.0
+        if abs(a - b) <= self.floor(key):
+            return 0.0
+        return a / b - 1.0 if b > 0 else math.inf
+
+
+@dataclass(frozen=True)
+class Decision:
+    """Whether the schedule pays, and the one-line reason."""
+
+    pays: bool
+    reason: str
+
+
+def single_search(problems: Sequence[engine.Problem], own: Sequence[np.ndarray],
+                  settings: firefly.Settings | None = None, seed: int | None = 0,
+                  progress: Callable[[int, int], None] | None = None) -> np.ndarray:
+    """The one gain set (kp, ki, kd) best over every speed's ride problem (as each speed was
+    tuned: its reference, hard limits as penalties): the lowest sum over speeds of the cost
+    relative to that of the speed's ``own`` set, among the firefly's optimum over the union
+    of the speeds' default bounds and the ``own`` sets themselves."""
+    plain = list(problems)
+    sets = np.vstack([np.atleast_2d(g) for g in own])
+    if len(plain) != sets.shape[0] or not plain:
+        raise ValueError("a single set needs one own set per speed")
+    scale = np.array([engine.evaluate(p, g[None, :]).cost[0] for p, g in zip(plain, sets,
+                                                                            strict=True)])
+    if not np.all(np.isfinite(scale) & (scale > 0)):
+        raise ValueError("a speed's own set has no finite ride cost")
+
+    def cost(g: np.ndarray) -> np.ndarray:
+        return sum(engine.evaluate(p, g).cost / c for p, c in zip(plain, scale, strict=True))
+
+    bounds = [engine.default_bounds(p) for p in plain]
+    union = firefly.Bounds.from_ranges(np.min([b.lower for b in bounds], axis=0),
+                                       np.max([b.upper for b in bounds], axis=0))
+    found = firefly.minimise(cost, union, settings, seed, progress).gains
+    sets = engine.quantise(np.vstack([found[None, :], sets])) / float(1 << 23)
+    return sets[int(np.argmin(cost(sets)))]
+
+
+def grid(points: Sequence[Point], config: loopconfig.LoopConfig):
+    """The firmware's grid for the table ``points`` (`firmware.schedule`): its entries'
+    gains (G, 3) q23, their `loopconfig.SwarmGains` and the table as `closedloop.simulate`
+    takes it (steps per segment, points, their rpm_q4...)."""
+    from firmware import schedule as fw
+    from firmware.fixedpoint_host import rpm_to_q4
+
+    table = [(rpm_to_q4(p.rpm), *p.q23) for p in points]
+    q = np.array(fw.grid(table), dtype=np.int64)
+    sched = np.array([fw.steps(len(table)), len(table), *(t[0] for t in table)], np.int64)
+    return q, loopconfig.swarm_gains(q[:, 0], q[:, 1], q[:, 2], config), sched
+
+
+def held(points: Sequence[Point], rpm_q4: int) -> np.ndarray:
+    """The gains (kp, ki, kd) the schedule runs at a steady setpoint ``rpm_q4``."""
+    from firmware import schedule as fw
+    from firmware.fixedpoint_host import rpm_to_q4
+
+    table = [(rpm_to_q4(p.rpm), *p.q23) for p in points]
+    entry = fw.index(tuple(t[0] for t in table), fw.steps(len(table)), rpm_q4)
+    return np.array(fw.grid(table)[entry], float) / float(1 << 23)
+
+
+def figures_single(problem: engine.Problem, gains: np.ndarray) -> Figures:
+    """A single set's figures at ``problem``'s operating point."""
+    return _figures(problem, engine.evaluate(problem, np.atleast_2d(gains), full=True), None)
+
+
+def figures_schedule(problem: engine.Problem, points: Sequence[Point]) -> Figures:
+    """The schedule's figures at ``problem``'s operating point: its step run on the
+    scheduled loop (the gains follow the setpoint as on the board); the hill, Ms, margins and
+    noise of the gains in force at the operating point (the hill holds the setpoint, so the
+    schedule does not move)."""
+    _, sg, sched = grid(points, problem.config)
+    start = problem.start()
+    ev = engine.evaluate(problem, held(points, start.rpm_q4)[None, :], full=True)
+    run = closedloop.simulate(problem.plant, sg, problem.setpoint_q4(), problem.config,
+                              step_rpm=problem.setpoint_rpm, record=False, start=start,
+                              headroom_duty=problem.headroom_duty(), schedule=sched)
+    return _figures(problem, ev, run.metrics)
+
+
+def _figures(problem: engine.Problem, ev: engine.Evaluation,
+             step: metrics.StepMetrics | None) -> Figures:
+    """The figures of ``ev``; with ``step``, the scheduled step's in place of the held set's
+    (and the hard limits judged on it)."""
+    row = ev.row(0)
+    feasible = bool(ev.feasible[0])
+    if step is not None:
+        feasible = bool(engine.score(problem, step, ev.margins, ev.hill, ev.duty_noise)[1][0])
+        row["itae"] = float(step.itae[0])
+    return Figures(row["itae"], row["hill_iae_rpm_s"], row["ms"], row["duty_noise"], feasible)
+
+
+def evaluation_points(speeds: Sequence[float]) -> list[tuple[float, int, bool]]:
+    """(operating rpm, index of the model to score on, between) for every surveyed speed and
+    every midpoint, the midpoint on both neighbours' models."""
+    out = []
+    for i, rpm in enumerate(speeds):
+        out.append((rpm, i, False))
+        if i + 1 < len(speeds):
+            mid = 0.5 * (rpm + speeds[i + 1])
+            out += [(mid, i, True), (mid, i + 1, True)]
+    return out
+
+
+def decide(rows: Sequence[Row], margin: float = MARGIN,
+           tolerance: float = TOLERANCE) -> Decision:
+    """The rule: the schedule pays when it meets every hard limit at every point, is at least
+    ``margin`` better than the single set on one of the ride's `FIGURES` (step ITAE, hill
+    IAE, duty noise) at some point, and nowhere more than ``tolerance`` worse on any
+    (differences under `Row.floor` are ties) -- or when the single set misses a hard limit
+    somewhere and the schedule does not.  Otherwise one set is enough."""
+    bad = [_at(r) for r in rows if not r.schedule.feasible]
+    if bad:
+        return Decision(False, "one set is enough: the schedule misses a hard limit at "
+                               + ", ".join(bad))
+    missed = [_at(r) for r in rows if not r.single.feasible]
+    if missed:
+        return Decision(True, "the schedule pays: the single set misses a hard limit at "
+                              + ", ".join(missed))
+    best = min(((r.change(k), k, r) for r in rows for k in FIGURES), key=lambda t: t[0])
+    worst = max(((r.change(k), k, r) for r in rows for k in FIGURES), key=lambda t: t[0])
+    gain = (f"{_NAMES[best[1]]} {-100 * best[0]:.0f} % lower at {_at(best[2])}"
+            if best[0] < 0 else "no figure better anywhere")
+    loss = (f"{_NAMES[worst[1]]} {100 * worst[0]:.0f} % higher at {_at(worst[2])}"
+            if worst[0] > 0 else "no figure worse anywhere")
+    if best[0] > -margin:
+        return Decision(False, f"one set is enough: the schedule's best is {gain}, under the "
+                               f"{100 * margin:g} % it must gain ({loss})")
+    if worst[0] > tolerance:
+        return Decision(False, f"one set is enough: the schedule gains ({gain}) but loses "
+                               f"more than {100 * tolerance:g} % ({loss})")
+    return Decision(True, f"the schedule pays: {gain}, and {loss}")
+
+
+_NAMES = {"itae": "step ITAE", "hill_iae_rpm_s": "hill IAE", "duty_noise": "duty noise"}
+
+
+def _at(row: Row) -> str:
+    return (f"{row.rpm:g} rpm" + (f" on the {row.model_rpm:g} rpm model" if row.between
+                                  else ""))
