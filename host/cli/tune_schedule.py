@@ -75,8 +75,8 @@ def run(survey_path: str, opts: Options) -> tuple[gainsfile.Gains, list[str]]:
             single = schedule.single_search(
                 problems, [per_speed[p.rpm].gains[0] for p in points], settings, opts.seed,
                 progress=lambda done, total: bar.update(1))
-        rows = [_row(speeds, problems, rpm, i, between, single, points, opts)
-                for rpm, i, between in schedule.evaluation_points([s.rpm for s in speeds])]
+        rows = [_row(speeds, rpm, i, j, single, points, opts)
+                for rpm, i, j in schedule.evaluation_points([s.rpm for s in speeds])]
     except ValueError as exc:
         raise HostError(f"cannot tune the schedule: {exc}") from exc
     decision = schedule.decide(rows)
@@ -112,15 +112,17 @@ def _problem(sp: _Speed, rpm: float, opts: Options) -> engine.Problem:
         raise HostError(f"the ride at {rpm:g} rpm on the {sp.rpm:g} rpm model: {exc}") from None
 
 
-def _row(speeds, problems, rpm, i, between, single, points, opts) -> schedule.Row:
-    """The comparison at ``rpm`` on speed ``i``'s model: its own problem (with the reference
-    it was tuned with) at a surveyed speed, the reference of speed ``i`` between two."""
-    problem = problems[i]
-    if between:
-        problem = _problem(speeds[i], rpm, opts)
-        problem = dataclasses.replace(problem, ride=dataclasses.replace(
-            problem.ride, reference=problems[i].ride.reference))
-    return schedule.Row(rpm, speeds[i].rpm, between, problem.setpoint_rpm - problem.from_rpm,
+def _row(speeds, rpm, i, j, single, points, opts) -> schedule.Row:
+    """The comparison at ``rpm`` on speed ``i``'s model, or (``j != i``) halfway between
+    speeds ``i`` and ``j`` on the mean of their plants."""
+    problem = _problem(speeds[i], rpm, opts)
+    name = f"{speeds[i].rpm:g}"
+    if j != i:
+        other = _problem(speeds[j], rpm, opts)
+        problem = dataclasses.replace(problem, plant=schedule.mean_plant(problem.plant,
+                                                                         other.plant))
+        name += f"|{speeds[j].rpm:g}"
+    return schedule.Row(rpm, name, problem.setpoint_rpm - problem.from_rpm,
                         schedule.figures_single(problem, single),
                         schedule.figures_schedule(problem, points))
 
@@ -143,8 +145,7 @@ def _gains(speeds, problems, points, per_speed, single, rows, decision,
         "tolerance": schedule.TOLERANCE, "by": "setpoint",
         "points": [{"rpm": p.rpm, "method": p.method, "kp_q23": p.q23[0], "ki_q23": p.q23[1],
                     "kd_q23": p.q23[2]} for p in points],
-        "rows": [{"rpm": r.rpm, "model_rpm": r.model_rpm, "between": r.between,
-                  "step_rpm": r.step_rpm,
+        "rows": [{"rpm": r.rpm, "model": r.model, "step_rpm": r.step_rpm,
                   "single": _json(r.single), "schedule": _json(r.schedule)} for r in rows]}
     table = None
     if decision.pays:
@@ -167,7 +168,7 @@ def _report(points, single, rows, decision) -> list[str]:
         lines.append(f"{p.rpm:>10g}  {p.method:>10}  " + "  ".join(f"{v:>10.4g}" for v in g))
     lines.append("single set (the best over every surveyed speed): kp {:.4g}, ki {:.4g}, "
                  "kd {:.4g}".format(*single))
-    head = ("rpm", "model rpm", "ITAE single", "ITAE sched", "hill single", "hill sched",
+    head = ("rpm", "model", "ITAE single", "ITAE sched", "hill single", "hill sched",
             "noise single", "noise sched", "Ms single", "Ms sched")
     lines.append("  ".join(f"{h:>12}" for h in head))
     for r in rows:
@@ -176,10 +177,10 @@ def _report(points, single, rows, decision) -> list[str]:
                  b.duty_noise, a.ms, b.ms)
         flags = "" if a.feasible and b.feasible else "  (misses a hard limit: " + ", ".join(
             n for n, f in (("single", a), ("schedule", b)) if not f.feasible) + ")"
-        lines.append(f"{r.rpm:>12g}  {r.model_rpm:>12g}  "
+        lines.append(f"{r.rpm:>12g}  {r.model:>12}  "
                      + "  ".join(f"{v:>12.4g}" for v in cells) + flags)
     lines.append("units: step ITAE s^2 (of e/r, the ride's 5 % step), hill IAE rpm s, duty noise "
-                 "std; between two speeds on each neighbour's model")
+                 "std; model A|B: between two surveyed speeds, the mean of their models")
     lines.append(f"decision: {decision.reason} (rule: at least {100 * schedule.MARGIN:g} % "
                  "better on the step, the hill or the duty noise somewhere, nowhere more than "
                  f"{100 * schedule.TOLERANCE:g} % worse on any, every hard limit met; "

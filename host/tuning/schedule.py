@@ -4,11 +4,11 @@ scored on the board's scheduled loop, and the rule that says whether the schedul
 A survey gives one model per speed; `host tune --schedule` tunes each for the ride at its own
 speed (the table's points) and, here, searches the one gain set best over all of them
 (`single_search`: the sum over speeds of the ride cost relative to that speed's own best).
-`compare` scores both at every surveyed speed, on that speed's model, and between each pair
-of neighbours, on both neighbours' models (the plant there lies between them): the ride's
-small step and hill from that operating point, with the schedule run as the firmware runs it
-(`firmware.schedule`'s grid, selected by the slewed setpoint in `kernels.pid_step`'s loop).
-`decide` applies the rule of docs/tuning.md ("When a schedule pays").
+`figures_single` and `figures_schedule` score both at every surveyed speed, on that speed's
+model, and halfway between two, on the mean of their models (`mean_plant`): the ride's small
+step, hill and duty noise from that operating point, the schedule run as the firmware runs it
+(`firmware.schedule`'s grid, its entry picked by the slewed setpoint: `kernels.scheduled`).
+`decide` applies the rule of docs/tuning.md ("Gain scheduling: when it pays").
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from host.tuning import closedloop, engine, firefly, loopconfig, metrics
+from host.tuning import closedloop, discrete, engine, firefly, loopconfig, metrics
 
 MARGIN = 0.10  # the schedule pays if 10 % better on a figure somewhere ...
 TOLERANCE = 0.05  # ... and nowhere more than 5 % worse on any
@@ -53,13 +53,12 @@ class Figures:
 
 @dataclass(frozen=True)
 class Row:
-    """One row of the comparison: the operating point (rpm), the surveyed speed whose model
-    it was scored on, whether it is a surveyed speed or between two, the step's size (rpm)
-    and the figures."""
+    """One row of the comparison: the operating point (rpm), the plant it was scored on
+    (a surveyed speed's model, or between two the mean of theirs: ``model``, e.g. "100" or
+    "100|200"), the step's size (rpm) and the figures."""
 
     rpm: float
-    model_rpm: float
-    between: bool
+    model: str
     step_rpm: float
     single: Figures
     schedule: Figures
@@ -172,16 +171,30 @@ def _figures(problem: engine.Problem, ev: engine.Evaluation,
     return Figures(row["itae"], row["hill_iae_rpm_s"], row["ms"], row["duty_noise"], feasible)
 
 
-def evaluation_points(speeds: Sequence[float]) -> list[tuple[float, int, bool]]:
-    """(operating rpm, index of the model to score on, between) for every surveyed speed and
-    every midpoint, the midpoint on both neighbours' models."""
+def evaluation_points(speeds: Sequence[float]) -> list[tuple[float, int, int]]:
+    """(operating rpm, index of the model, index of the other model) for every surveyed speed
+    (both indices its own) and every midpoint between two (its neighbours)."""
     out = []
     for i, rpm in enumerate(speeds):
-        out.append((rpm, i, False))
+        out.append((rpm, i, i))
         if i + 1 < len(speeds):
-            mid = 0.5 * (rpm + speeds[i + 1])
-            out += [(mid, i, True), (mid, i + 1, True)]
+            out.append((0.5 * (rpm + speeds[i + 1]), i, i + 1))
     return out
+
+
+def mean_plant(p: discrete.DiscretePlant, q: discrete.DiscretePlant) -> discrete.DiscretePlant:
+    """The plant between two surveyed speeds: the mean of their responses, (P + Q) / 2 --
+    its DC gain and step response halfway between theirs -- as P and Q side by side (each
+    with its own dead time), their outputs averaged."""
+    if abs(p.dt_s - q.dt_s) > 1e-12:
+        raise ValueError("the two plants were discretised at different rates")
+    n, m = p.order, q.order
+    a = np.zeros((n + m, n + m))
+    a[:n, :n], a[n:, n:] = p.a, q.a
+    b = np.vstack([p.b, q.b])
+    c = 0.5 * np.hstack([p.c, q.c])
+    num = 0.5 * np.polyadd(np.polymul(p.num_z, q.den_z), np.polymul(q.num_z, p.den_z))
+    return discrete.DiscretePlant(a, b, c, num, np.polymul(p.den_z, q.den_z), p.dt_s)
 
 
 def decide(rows: Sequence[Row], margin: float = MARGIN,
@@ -192,10 +205,14 @@ def decide(rows: Sequence[Row], margin: float = MARGIN,
     (differences under `Row.floor` are ties) -- or when the single set misses a hard limit
     somewhere and the schedule does not.  Otherwise one set is enough."""
     bad = [_at(r) for r in rows if not r.schedule.feasible]
+    missed = [_at(r) for r in rows if not r.single.feasible]
+    if bad and missed:
+        return Decision(False, "neither the schedule nor one set meets every hard limit (the "
+                               f"schedule misses at {', '.join(bad)}, the single set at "
+                               f"{', '.join(missed)}): survey more speeds or relax --max-ms")
     if bad:
         return Decision(False, "one set is enough: the schedule misses a hard limit at "
                                + ", ".join(bad))
-    missed = [_at(r) for r in rows if not r.single.feasible]
     if missed:
         return Decision(True, "the schedule pays: the single set misses a hard limit at "
                               + ", ".join(missed))
@@ -218,5 +235,4 @@ _NAMES = {"itae": "step ITAE", "hill_iae_rpm_s": "hill IAE", "duty_noise": "duty
 
 
 def _at(row: Row) -> str:
-    return (f"{row.rpm:g} rpm" + (f" on the {row.model_rpm:g} rpm model" if row.between
-                                  else ""))
+    return f"{row.rpm:g} rpm" + (" (between the surveyed speeds)" if "|" in row.model else "")
