@@ -16,6 +16,12 @@ ride objective (the default) at ``--small-from-rpm``: its small step to ``--smal
 loop held steady, inside the limits, which measures the tuning; and its hill, the load step the
 board runs (`host step --from-rpm R0 --hill DUTY`), measured beside the tuner's hill IAE.  Ms and
 duty noise are the tuner's predictions.
+
+On the road (``--plant road``) nothing jumps the duty: the excitation is a setpoint PRBS the
+board's own loop follows (`host excite --closed-loop`), `host identify` fits through that loop,
+and, while the board still runs its untuned linear loop, it surveys three speeds (`host
+survey`), tunes a gain table by speed (`host tune --schedule`) and at the end prints whether
+it pays against the single best set (pushing the table if so).
 """
 
 from __future__ import annotations
@@ -91,13 +97,24 @@ def run_chain(plant: str, out: pathlib.Path, speed: float, rpm: float, small,
     try:
         _say("flash the firmware onto the (emulated) board")
         host("flash", port, "--yes")
-        _say("excite: PRBS on the duty around an operating point, captured to a CSV")
-        host("excite", port, "-o", str(out / "prbs.csv"))
-        # --auto: the paper's 3 poles and 1 zero cannot hold both the loop's delay and the
-        # paper plant's slow pole-zero pair; the order is chosen on held-out data
-        _say("identify: a transfer function from duty to rpm, its order chosen on held-out data")
-        host("identify", str(out / "prbs.csv"), "--auto", "-o", str(out / "model.json"),
-             "--plot", str(out / "fit.png"))
+        if plant == "road":  # no open-loop duty jumps on a road: the board holds the speed
+            _say("excite: PRBS on the setpoint around 150 rpm, the board's own loop holding it "
+                 "(closed loop: safe on the road), captured to a CSV")
+            host("excite", port, *ROAD_EXCITE, "-o", str(out / "prbs.csv"))
+            _say("identify: through the known loop (the log's header says closed loop), the "
+                 "rider's mechanical pole and a pole-zero pair for the delay")
+            host("identify", str(out / "prbs.csv"), *ROAD_ORDER, "-o", str(out / "model.json"),
+                 "--plot", str(out / "fit.png"))
+            scheduled = schedule_section(port, out)  # on the board's untuned, linear loop
+        else:
+            _say("excite: PRBS on the duty around an operating point, captured to a CSV")
+            host("excite", port, "-o", str(out / "prbs.csv"))
+            # --auto: the paper's 3 poles and 1 zero cannot hold both the loop's delay and the
+            # paper plant's slow pole-zero pair; the order is chosen on held-out data
+            _say("identify: a transfer function from duty to rpm, its order chosen on held-out "
+                 "data")
+            host("identify", str(out / "prbs.csv"), "--auto", "-o", str(out / "model.json"),
+                 "--plot", str(out / "fit.png"))
         _say("tune for the paper's step from rest: every method on the firmware's own loop")
         host("tune", str(out / "model.json"), "--objective", "itae", "--setpoint", str(rpm), "-o",
              str(out / "gains.json"), "--plot", str(out / "tune.png"))
@@ -110,9 +127,52 @@ def run_chain(plant: str, out: pathlib.Path, speed: float, rpm: float, small,
                                              predicted=gains["methods"][method])
         result = {"gains": gains, "measured": measured,
                   "small": small_signal(port, out, small, wanted)}
+        if plant == "road":
+            result["schedule"] = scheduled
+            if scheduled["decision"].get("pays"):
+                _say("the schedule pays: push the table")
+                host("push", port, str(out / "gains_schedule.json"))
     finally:
         stop_sim(sim)
     return result
+
+
+# The road's identification (docs/identification.md): 500 ms bits put the PRBS's energy
+# where the rider's ~6 s mechanical time constant is; the survey's speeds stay under the
+# ~285 rpm the road allows at the 95 % duty limit (less the hill's 5 %).
+ROAD_EXCITE = ("--closed-loop", "--setpoint-rpm", "150", "--amplitude-rpm", "20", "--bit-ms",
+               "500", "--seconds", "130")
+ROAD_ORDER = ("--poles", "2", "--zeros", "1")
+ROAD_SURVEY = ("--speeds", "100,175,250", "--bit-ms", "500", "--seconds", "64",
+               *ROAD_ORDER, "--settle-timeout-s", "240")
+
+
+def schedule_section(port: str, out: pathlib.Path) -> dict:
+    """Survey the road at three speeds (closed loop, on the gains the board runs: its
+    defaults, slow but linear -- tuned ones would drive a +-20 rpm setpoint PRBS from duty 0
+    to 95 %), tune a schedule and say whether it pays."""
+    _say("survey: the plant at 100, 175 and 250 rpm, each identified in closed loop")
+    host("survey", port, *ROAD_SURVEY, "-o", str(out / "survey"))
+    _say("tune a gain table by speed, and the single best set, and compare them")
+    gains = host("tune", "--schedule", str(out / "survey" / "survey.json"), "-o",
+                 str(out / "gains_schedule.json"), "--json", json_out=True) or {}
+    return {"gains": gains, "decision": gains.get("objective", {}).get("schedule_decision", {})}
+
+
+def schedule_table(result: dict) -> str:
+    """The schedule against the single set at each surveyed speed and between, and the rule's
+    verdict."""
+    d = result["decision"]
+    lines = [f"{'rpm':>8} {'model':>9} " + " ".join(
+        f"{h:>22}" for h in ("step ITAE single/sched", "hill IAE single/sched",
+                             "duty noise single/sched", "Ms single/sched"))]
+    for row in d.get("rows", []):
+        a, b = row["single"], row["schedule"]
+        lines.append(f"{row['rpm']:>8g} {row['model']:>9} " + " ".join(
+            f"{_fmt(a[k]) + ' / ' + _fmt(b[k]):>22}"
+            for k in ("itae", "hill_iae_rpm_s", "duty_noise", "ms")))
+    lines.append(f"decision: {d.get('reason', '-')}")
+    return "\n".join(lines)
 
 
 def small_signal(port: str, out: pathlib.Path, small,
@@ -227,8 +287,10 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m host.demo", description=__doc__.split("\n")[0])
     parser.add_argument("--plant", choices=("bench", "road", "paper"), default="bench")
     parser.add_argument("--out", default="out", type=pathlib.Path)
-    parser.add_argument("--speed", type=float, default=4.0,
-                        help="emulated seconds per wall second (the host's heartbeat allows ~6)")
+    parser.add_argument("--speed", type=float, default=None,
+                        help="emulated seconds per wall second (the host's heartbeat allows ~6; "
+                             "default 4, on the road 2: its survey at 4 ended on the board's 2 s "
+                             "silence timeout in both runs tried, at a load of 10-20)")
     parser.add_argument("--rpm", type=float, default=250.0,
                         help="the step from rest: its setpoint")
     parser.add_argument("--small-from-rpm", dest="from_rpm", type=float, default=200.0,
@@ -241,6 +303,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="the methods pushed and stepped on the emulator, comma-separated, "
                              "or 'all' (the tables list every method, predicted)")
     args = parser.parse_args(argv)
+    if args.speed is None:
+        args.speed = 2.0 if args.plant == "road" else 4.0
     wanted = None if args.methods == "all" else tuple(args.methods.split(","))
     small = argparse.Namespace(from_rpm=args.from_rpm, rpm=args.small_rpm, seconds=args.seconds)
     os.environ.setdefault("MPLBACKEND", "Agg")
@@ -261,6 +325,10 @@ def main(argv: list[str] | None = None) -> int:
     _say("results: the ride at the operating point (its small step inside the limits: the "
          "tuning; its hill on the board too, measured / predicted; Ms and noise predicted)")
     print(table(result["small"]["gains"], result["small"]["measured"]))
+    if "schedule" in result:
+        _say("results: a gain schedule on the road (predicted on the surveyed models; between "
+             "two speeds on the mean of their models)")
+        print(schedule_table(result["schedule"]))
     (args.out / "demo.json").write_text(json.dumps(result, indent=2) + "\n")
     print(f"\nplots: {args.out}/fit.png, tune.png, steps.png, tune_small.png, "
           "steps_small.png, bode.png; "
