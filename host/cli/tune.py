@@ -159,8 +159,8 @@ def command(model_path, survey_path, method, objective, setpoint_rpm, from_rpm, 
         from host.cli import tune_schedule
 
         opts = tune_schedule.Options(horizon_s, max_ms, hill_duty, noise_rpm, pole_pairs,
-                                     hall_avg, edge_jitter_us, seed, runs, config,
-                                     delay_samples, bounds, max_overshoot, force, as_json)
+                                     hall_avg, edge_jitter_us, seed, runs, config, bounds,
+                                     max_overshoot, force, as_json)
         gains, report = tune_schedule.run(survey_path, opts)
         if out_path:
             gainsfile.write(out_path, gains)

@@ -19,9 +19,7 @@ from firmware.fixedpoint_host import gain_to_q23
 from host.cli import tune_methods as tune
 from host.errors import HostError
 from host.files import gainsfile, surveyfile
-from host.tuning import choice, engine, firefly, plant, schedule
-
-MAX_POINTS = 8  # the firmware's table holds at most this many points
+from host.tuning import choice, engine, firefly, loopconfig, plant, schedule
 
 
 @dataclasses.dataclass(frozen=True)
@@ -37,8 +35,7 @@ class Options:
     edge_jitter_us: float
     seed: int
     runs: int
-    config: object
-    delay_samples: int
+    config: loopconfig.LoopConfig
     bounds: firefly.Bounds | None
     max_overshoot: float
     force: bool
@@ -89,9 +86,9 @@ def _speeds(survey_path: str, opts: Options) -> list[_Speed]:
     if len(entries) < 2:
         raise HostError(f"survey file {survey_path}: one speed only "
                         f"({entries[0].setpoint_rpm:g} rpm): a schedule needs two or more")
-    if len(entries) > MAX_POINTS:
+    if len(entries) > gainsfile.POINTS_MAX:
         raise HostError(f"survey file {survey_path}: {len(entries)} speeds; the board's table "
-                        f"holds at most {MAX_POINTS}")
+                        f"holds at most {gainsfile.POINTS_MAX}")
     out = []
     for e in entries:
         model = tune.load_model(str(e.model_path))
