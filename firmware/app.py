@@ -309,6 +309,7 @@ class App:
 
     def _idle(self):
         self._restore(self.trial.stop())  # untried gains never outlive the run they ran in
+        self.pid.sched_hold_q4 = -1
         self._new_conn()
         self.mode = _MODE_IDLE
         self.target_q4 = 0
@@ -320,6 +321,7 @@ class App:
         mode = self.mode
         if mode != _MODE_EXCITE and mode != _MODE_RELAY:
             return
+        self.pid.sched_hold_q4 = -1
         self._new_conn()
         if self._return_mode == _MODE_SPEED:
             self.mode = _MODE_SPEED
@@ -428,6 +430,7 @@ class App:
             self._env_q4 = d if d > a + a else a + a  # goes, or 2 x the amplitude
             if mode == _MODE_IDLE:
                 self.pid.reset(rpm, 0)
+            self.pid.sched_hold_q4 = c  # a table holds the entry of the operating point
         self._gen.start()
         self.mode = _MODE_EXCITE
         return 0

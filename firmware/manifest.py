@@ -19,8 +19,8 @@ options.defaults(board="rp2")  # type: ignore[name-defined]  # noqa: F821
 _board = options.board  # type: ignore[name-defined]  # noqa: F821
 
 _CORE = ("__init__.py", "app.py", "config.py", "excite.py", "failsafe.py", "fixedpoint.py",
-         "hall.py", "pid.py", "protocol.py", "schedule.py", "service.py", "store.py", "ticks.py",
-         "trial.py", "version.py")
+         "hall.py", "pid.py", "protocol.py", "schedule.py", "service.py", "store.py", "table.py",
+         "ticks.py", "trial.py", "version.py")
 _BOARD = {
     "rp2": ("rp2.py", "rp2_pins.py", "power_stage.py", "serial_port.py"),
     "esp32": ("esp32.py", "esp32_pins.py", "power_stage.py", "serial_port.py"),

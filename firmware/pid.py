@@ -197,12 +197,9 @@ class Pid:
         schedule, those of its entry for the present scheduling speed."""
         g = self.source()
         if not isinstance(g, tuple):
-            g = g.pick(self._sched_q4())
+            h = self.sched_hold_q4
+            g = g.pick(h if h >= 0 else (self._sp_q12 + _SP_ROUND) >> _SP_SHIFT)
         return g[0], g[1], g[2]
-
-    def _sched_q4(self):
-        h = self.sched_hold_q4
-        return h if h >= 0 else (self._sp_q12 + _SP_ROUND) >> _SP_SHIFT
 
     def _apply(self, g):
         e = self._e_q4  # move the change of P into I, so u does not jump

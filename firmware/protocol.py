@@ -49,6 +49,8 @@ T_CONFIG = const(0x15)  # the board's limits and failsafe settings (backup, erro
 T_COUNTERS = const(0x16)  # what the failsafes and the hall estimator counted
 T_TRIAL = const(0x17)  # run untried gains under the board's supervisor; reverted unless kept
 T_KEEP = const(0x18)  # the host's verdict on the running trial: 1 keep, 0 revert now
+T_TABLE = const(0x1A)  # one point of a gain table by speed (firmware/schedule.py)
+T_GET_TABLE = const(0x1B)  # one point of the table that runs
 
 # Error codes in a NAK (and the reason a Decoder gives its on_bad callback).
 _E_BAD_CRC = const(1)
@@ -124,9 +126,11 @@ REQUEST = {
     T_REPL: b"",
     T_CONFIG: b"",
     T_COUNTERS: b"",
-    T_TRIAL: b"<iiiIHH",
+    T_TRIAL: b"<iiiIHHB",  # ..., table: 1 tries the table held by T_TABLE (run 0) instead
     T_KEEP: b"<B",
     T_RELAY_RESULT: b"",
+    T_TABLE: b"<BBBhiii",  # run, index, count, rpm_q4, kp_q23, ki_q23, kd_q23
+    T_GET_TABLE: b"<B",  # index
 }
 # command type -> the format of the fields its ACK carries after the command type byte
 REPLY = {
@@ -137,6 +141,7 @@ REPLY = {
     T_COUNTERS: b"<HHHHHHH",
     T_CLEAR_FAULTS: b"<H",
     T_RELAY_RESULT: b"<BBHHIII",
+    T_GET_TABLE: b"<BBhiii",  # points (0: one gain set runs), entry in force, the point
 }
 # board -> host messages other than ACK
 MESSAGE = {
@@ -160,10 +165,13 @@ RANGES = {
     T_CHIRP: ((0, 1), (1, 32767), (1, 65535), (1, 65535), (100, 600000), _CONN),
     T_RELAY: ((1, 32767), (0, 3200), _CONN),
     T_TRIAL: ((0, (KP_MAX << GAIN_Q) - 1), (0, (KI_MAX << GAIN_Q) - 1),
-              (0, (KD_MAX << GAIN_Q) - 1), (500, 600000), (1, 3200), (16, 32767)),
+              (0, (KD_MAX << GAIN_Q) - 1), (500, 600000), (1, 3200), (16, 32767), (0, 1)),
     T_KEEP: ((0, 1),),
+    T_GET_TABLE: ((0, 7),),
 }
 RANGES[T_SAVE_GAINS] = RANGES[T_SET_GAINS]
+# run, index, count, rpm_q4, then the gains (the board checks the order of the points)
+RANGES[T_TABLE] = ((0, 1), (0, 7), (2, 8), (0, RPM_MAX_Q4)) + RANGES[T_SET_GAINS]
 
 # Payload sizes by type, min and max (0xFF: unknown type), built once from the tables above.
 _MIN_LEN = bytearray(b"\xff" * 32)

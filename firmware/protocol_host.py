@@ -34,6 +34,7 @@ from firmware.protocol import (
     T_COUNTERS,
     T_ESTOP,
     T_GET_GAINS,
+    T_GET_TABLE,
     T_KEEP,
     T_PING,
     T_PRBS,
@@ -47,6 +48,7 @@ from firmware.protocol import (
     T_STEP,
     T_STOP,
     T_STREAM,
+    T_TABLE,
     T_TRIAL,
     check_fields,
     cobs_decode_into,
@@ -148,6 +150,8 @@ R_FAULT = 6
 R_SILENCE = 7
 R_STOPPED = 8
 R_HOST = 9
+# get_table's `entry` before a step has picked one (a table staged, not yet running)
+ENTRY_NONE = 0xFF
 # The relay_result reply's `state` byte (firmware/excite.py's Relay)
 RELAY_IDLE = 0
 RELAY_RUNNING = 1
@@ -206,8 +210,10 @@ _REQUEST_FIELDS = {
     T_RELAY: ("amplitude_duty_q15", "hysteresis_rpm_q4", "conn_id"),
     T_STOP: (), T_ESTOP: (), T_STATUS: (), T_CLEAR_FAULTS: (), T_REPL: (), T_CONFIG: (),
     T_COUNTERS: (),
-    T_TRIAL: _GAINS + ("window_ms", "band_rpm_q4", "limit_rpm_q4"),
+    T_TRIAL: _GAINS + ("window_ms", "band_rpm_q4", "limit_rpm_q4", "table"),
     T_KEEP: ("keep",), T_RELAY_RESULT: (),
+    T_TABLE: ("run", "index", "count", "rpm_q4") + _GAINS,
+    T_GET_TABLE: ("index",),
 }
 _REPLY_FIELDS = {
     T_PING: ("protocol_version",) + FW_FIELDS + ("rate_hz", "max_frame", "conn_id"),
@@ -221,6 +227,7 @@ _REPLY_FIELDS = {
     T_CLEAR_FAULTS: ("faults_still_active",),
     T_RELAY_RESULT: ("state", "cycles", "amplitude_duty_q15", "hysteresis_rpm_q4", "high_steps",
                      "low_steps", "pp_sum_rpm_q4"),
+    T_GET_TABLE: ("points", "entry", "rpm_q4") + _GAINS,
 }
 _MESSAGE_FIELDS = {
     T_NAK: ("command", "error", "field"),
@@ -244,6 +251,7 @@ TYPE_NAMES = {
     T_PRBS: "prbs", T_CHIRP: "chirp", T_RELAY: "relay", T_STOP: "stop", T_ESTOP: "estop",
     T_STATUS: "status", T_CLEAR_FAULTS: "clear_faults", T_REPL: "repl", T_CONFIG: "config",
     T_COUNTERS: "counters", T_TRIAL: "trial", T_KEEP: "keep", T_RELAY_RESULT: "relay_result",
+    T_TABLE: "table", T_GET_TABLE: "get_table",
     T_ACK: "ack",
     T_NAK: "nak", T_TELEM: "telemetry", T_TELEM_EXT: "telemetry_ext", T_BOOT: "boot",
 }

@@ -49,14 +49,19 @@ class Service:
         self._up_us = 0
         self.uptime_ms = 0
         self.frames_tx = 0
-        # the gains: the stored ones if they load and fit this rate and filter, else the defaults
+        # the gains: the stored set or table if it loads and fits this rate and filter, else
+        # the defaults
+        self._tab = None  # firmware/table.py's Tables, once a table is used
         self.store = GainStore(self.board.fs_root)
         status = self.store.load()
-        gains = self.store.gains
-        if status != LOADED or gains is None:
-            gains = app.config.default_gains_q23
+        gains = self.store.gains or app.config.default_gains_q23
         try:
-            app.pid.set_gains(gains[0], gains[1], gains[2])
+            if self.store.table is not None:
+                from firmware.table import unpack
+
+                app.pid.stage(self._tables().build(unpack(self.store.table)))
+            else:
+                app.pid.set_gains(gains[0], gains[1], gains[2])
         except ValueError:  # valid record, but not at this rate and filter
             status = REFUSED
             gains = app.config.default_gains_q23
@@ -182,6 +187,20 @@ class Service:
             if app.trial.running():  # the trial's fallback would be lost
                 return -1, p.pack_nak(ftype, seq, p.E_BUSY)
             return self._set_gains(ftype, seq, values)
+        if ftype == p.T_TABLE:
+            if values[0] and app.trial.running():  # the trial's fallback would be lost
+                return -1, p.pack_nak(ftype, seq, p.E_BUSY)
+            bad, table = self._tables().point(values)
+            if table is not None:
+                app.pid.stage(table)  # replaces the gains, as set_gains
+            return bad, None if bad >= 0 else p.pack_ack(ftype, seq)
+        if ftype == p.T_GET_TABLE:
+            t = app.pid.source()
+            if isinstance(t, tuple):  # one gain set: no table code to load
+                return -1, p.pack_ack(ftype, seq, (0, 0xFF, 0, 0, 0, 0))
+            from firmware.table import reply
+
+            return -1, p.pack_ack(ftype, seq, reply(t, values[0], app.pid.schedule is t))
         if ftype == p.T_KEEP:
             return self._post(ftype, values)
         if ftype == p.T_SAVE_GAINS:
@@ -216,14 +235,20 @@ class Service:
         if not app.speed_held():
             return p.NO_FIELD, None  # no speed held to try the gains at: set a setpoint first
         cfg = app.config
-        try:
-            trial = step_coefficients(values[0], values[1], values[2], cfg.rate_hz,
-                                      cfg.d_filter_hz)
-        except ValueError:  # kd too large for this rate and filter
-            return 2, None
-        g = app.pid.gains_q23()
-        fallback = step_coefficients(g[0], g[1], g[2], cfg.rate_hz, cfg.d_filter_hz)
-        return self._post(p.T_TRIAL, (trial, fallback, max(1, self._steps(values[3])),
+        if values[6]:  # the table held by T_TABLE (run 0), used once
+            tab = self._tab
+            if tab is None or tab.held is None:
+                return 6, None
+            trial = tab.held
+            tab.held = None
+        else:
+            try:
+                trial = step_coefficients(values[0], values[1], values[2], cfg.rate_hz,
+                                          cfg.d_filter_hz)
+            except ValueError:  # kd too large for this rate and filter
+                return 2, None
+        # the fallback is what runs, whole: a gain set's coefficients, or a table
+        return self._post(p.T_TRIAL, (trial, app.pid.source(), max(1, self._steps(values[3])),
                                       values[4], values[5]))
 
     def _refuse(self, ftype):
@@ -252,17 +277,32 @@ class Service:
             return 2, None
         return -1, p.pack_ack(ftype, seq)
 
+    def _tables(self):
+        if self._tab is None:
+            from firmware.table import Tables
+
+            self._tab = Tables(self.app.config.rate_hz, self.app.config.d_filter_hz)
+        return self._tab
+
     def _save(self, ftype, seq, values):
-        """Store the running gains if they are the ones the save names: a host that set them
-        before a reset would otherwise store whatever the board booted with."""
+        """Store what runs if it is what the save names (a table: by its first point's gains):
+        a host that set them before a reset would otherwise store whatever the board booted
+        with."""
         app = self.app
-        kp, ki, kd = app.pid.gains_q23()
+        t = app.pid.source()
+        table = None if isinstance(t, tuple) else t.points
+        kp, ki, kd = table[0][1:] if table else app.pid.gains_q23()
         if values[0] != kp or values[1] != ki or values[2] != kd:
             return p.pack_nak(ftype, seq, p.E_GAINS_DIFFER)
         if app.rpm_q4 != 0 or app.duty_q27 != 0:
             return p.pack_nak(ftype, seq, p.E_RUNNING)  # flash writes stall the CPU: stop first
         try:
-            self.store.save(kp, ki, kd)
+            if table:
+                from firmware.table import pack
+
+                self.store.write(pack(table))
+            else:
+                self.store.save(kp, ki, kd)
         except OSError:
             return p.pack_nak(ftype, seq, p.E_STORE_FAILED)
         app.svc_faults &= ~FAULT_STORE

@@ -1,10 +1,13 @@
-"""Gains persistence: one 19-byte record in `gains.bin` under the board's fs_root.
+"""Gains persistence: one record in `gains.bin` under the board's fs_root, a gain set or a table.
 
     offset  size  field
     0       4     magic b"EBTG"
-    4       1     record version (1)
+    4       1     record version: 1 a gain set (below), 2 a gain table (firmware/table.py)
     5       12    kp_q23, ki_q23, kd_q23: int32 little-endian
     17      2     CRC-16/CCITT-FALSE (firmware.protocol.crc16) of bytes 0..16, big-endian
+
+Every version has the magic, the version byte and the CRC of all bytes before it (`seal`);
+`load` keeps a valid version-2 record whole in ``table`` for firmware/table.py to read.
 
 A save writes `gains.tmp`, flushes and closes it, reads it back, then renames
 it over `gains.bin` (atomic on littlefs and POSIX).  Where rename cannot
@@ -23,8 +26,10 @@ FILE_NAME = "gains.bin"
 TMP_NAME = "gains.tmp"
 _MAGIC = b"EBTG"
 _VERSION = const(1)
+_V_TABLE = const(2)
 _FMT = "<4sBiii"
 RECORD_SIZE = const(19)
+_MAX_SIZE = const(120)  # a table of 8 points
 
 # load() results
 LOADED = const(0)
@@ -39,17 +44,27 @@ def _join(root, name):
     return root + name if root.endswith("/") else root + "/" + name
 
 
+def seal(version, body):
+    """A record: the magic, ``version``, ``body`` and the CRC of them."""
+    data = _MAGIC + bytes((version,)) + body
+    crc = crc16(data, 0, len(data))
+    return data + bytes((crc >> 8, crc & 0xFF))
+
+
 def pack_record(kp_q23, ki_q23, kd_q23):
-    body = struct.pack(_FMT, _MAGIC, _VERSION, kp_q23, ki_q23, kd_q23)
-    crc = crc16(body, 0, len(body))
-    return body + bytes((crc >> 8, crc & 0xFF))
+    return seal(_VERSION, struct.pack(b"<iii", kp_q23, ki_q23, kd_q23))
+
+
+def _sealed(data, version):
+    """Whether ``data`` is a whole record of ``version`` (magic, CRC)."""
+    n = len(data) if data is not None else 0
+    return (n > 6 and data[4] == version and data[:4] == _MAGIC
+            and crc16(data, 0, n - 2) == (data[n - 2] << 8) | data[n - 1])
 
 
 def unpack_record(data):
     """The record -> (kp_q23, ki_q23, kd_q23), or None if it is not a valid record."""
-    if data is None or len(data) != RECORD_SIZE:
-        return None
-    if crc16(data, 0, RECORD_SIZE - 2) != (data[RECORD_SIZE - 2] << 8) | data[RECORD_SIZE - 1]:
+    if data is None or len(data) != RECORD_SIZE or not _sealed(data, _VERSION):
         return None
     magic, version, kp, ki, kd = struct.unpack(_FMT, data[: RECORD_SIZE - 2])
     if magic != _MAGIC or version != _VERSION:
@@ -65,7 +80,7 @@ def unpack_record(data):
 def _read(path):
     try:
         with open(path, "rb") as f:
-            return f.read(RECORD_SIZE + 1)  # one byte more: a longer file is not a record
+            return f.read(_MAX_SIZE + 1)  # one byte more: a longer file is not a record
     except OSError:
         return None
 
@@ -84,36 +99,43 @@ def _sync(f):
 
 
 class GainStore:
-    """The gain record under `root`; `load()` at boot, `save(...)` while the motor is stopped."""
+    """The gain record under `root`; `load()` at boot, `save(...)` (or `write` of a table's
+    record) while the motor is stopped.  After `load`, ``gains`` holds a gain set's record, or
+    ``table`` a table's (whole), or neither."""
 
     def __init__(self, root):
         self.path = _join(root, FILE_NAME)
         self.tmp_path = _join(root, TMP_NAME)
         self.gains = None
+        self.table = None
         self.saves = 0
 
     def load(self):
-        """LOADED (gains in self.gains), MISSING or CORRUPT (self.gains None)."""
+        """LOADED (self.gains or self.table), MISSING or CORRUPT (both None)."""
         data = _read(self.path)
-        gains = unpack_record(data)
-        if gains is None:
-            tmp = unpack_record(_read(self.tmp_path))
-            if tmp is not None:  # a save was cut between remove and rename: finish it
-                gains = tmp
-                try:
-                    self._replace()
-                except OSError:
-                    pass  # the record is good; the next save replaces the file again
-        else:
+        if self._take(data):
             _remove(self.tmp_path)  # a save cut before its rename: the old record stands
-        self.gains = gains
-        if gains is not None:
+            return LOADED
+        if self._take(_read(self.tmp_path)):  # a save was cut between remove and rename:
+            try:  # finish it
+                self._replace()
+            except OSError:
+                pass  # the record is good; the next save replaces the file again
             return LOADED
         return MISSING if data is None else CORRUPT
 
+    def _take(self, rec):
+        self.gains = unpack_record(rec)
+        self.table = rec if _sealed(rec, _V_TABLE) else None
+        return self.gains is not None or self.table is not None
+
     def save(self, kp_q23, ki_q23, kd_q23):
         """Write the record atomically; OSError if the file system fails or reads back wrong."""
-        record = pack_record(kp_q23, ki_q23, kd_q23)
+        self.write(pack_record(kp_q23, ki_q23, kd_q23))
+        self.gains = (kp_q23, ki_q23, kd_q23)
+
+    def write(self, record):
+        """Write any sealed record atomically (as `save`)."""
         with open(self.tmp_path, "wb") as f:
             f.write(record)
             _sync(f)
@@ -121,7 +143,6 @@ class GainStore:
             _remove(self.tmp_path)
             raise OSError(5)  # EIO: the flash did not keep what was written
         self._replace()
-        self.gains = (kp_q23, ki_q23, kd_q23)
         self.saves += 1
 
     def _replace(self):

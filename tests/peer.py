@@ -359,6 +359,8 @@ class Peer:
             self.gains = values[:3]
         elif ftype == p.T_KEEP:
             self.trial = 2 if values[0] else 3
+        elif ftype == p.T_GET_TABLE:
+            reply = (0, p.ENTRY_NONE, 0, 0, 0, 0)  # the fake runs one gain set
         elif ftype == p.T_COUNTERS:
             reply = (0,) * len(p.FAILSAFE_COUNTERS)
         elif ftype == p.T_CONFIG:

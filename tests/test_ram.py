@@ -160,9 +160,11 @@ def test_the_frozen_manifest_holds_what_host_flash_copies(board):
 
 
 BUDGET = 48 * 1024  # bytes resident on a 32-bit board, firmware and board modules (issue 17)
-# What the firmware keeps today (bench ram: rp2 47 232, esp32 46 848 B) and a little: a change
-# that adds more than this is seen here even while it stays inside the budget.
-CEILING = 47_232 + 512
+# What the firmware keeps today and a little: a change that adds more than this is seen here
+# even while it stays inside the budget.  Gain tables (issue 15) took the rp2 firmware from
+# 47 392 to 48 944 B (the table's own code, firmware/schedule.py and firmware/table.py, loads
+# only once a table is used): the ceiling is now the budget, so the next addition cuts first.
+CEILING = min(48_944 + 512, BUDGET)
 
 
 def _resident(board, tmp_path) -> dict:

@@ -10,6 +10,7 @@ from firmware.fixedpoint_host import q23_to_gain
 from host import faults
 from host.board import link as linkmod
 from host.board import motion
+from host.board import table as tablemod
 
 # the board's gain store (firmware/store.py's load results)
 STORE_NAMES = {0: "saved gains", 1: "defaults (nothing saved yet)",
@@ -27,12 +28,19 @@ def read_status(lnk: linkmod.Link) -> dict:
     st = linkmod.status(lnk)
     config = motion.board_config(lnk)
     counted = dict(zip(protocol.FAILSAFE_COUNTERS, lnk.request(protocol.T_COUNTERS), strict=True))
+    running = tablemod.read(lnk)
     return {"port": lnk.port, "firmware_version": info.firmware_version,
             "protocol_version": info.protocol_version, "rate_hz": st["rate_hz"],
             "uptime_s": st["uptime_ms"] / 1000, "mode": st["mode"],
             "gains": {"kp": q23_to_gain(kp), "ki": q23_to_gain(ki), "kd": q23_to_gain(kd),
                       "kp_q23": kp, "ki_q23": ki, "kd_q23": kd},
             "gains_from": STORE_NAMES.get(st["store"], f"store state {st['store']}"),
+            "schedule": None if running is None else {
+                "by": "setpoint", "entry": running.entry,
+                "points": [dict(zip(("rpm", "kp_q23", "ki_q23", "kd_q23"),
+                                    (pt[0] / 16, *pt[1:]), strict=True))
+                           for pt in running.points]},
+            "schedule_text": tablemod.describe(running),
             "mode_name": motion.MODE_NAMES.get(st["mode"], str(st["mode"])),
             "hall": {"state": None if st["hall_state"] == 0xFF else st["hall_state"],
                      "direction": st["direction"]},

@@ -31,6 +31,7 @@ from firmware.protocol_host import (
 from host import faults
 from host.board import capture, experiments, motion, settle
 from host.board import link as linkmod
+from host.board import table as tablemod
 from host.errors import HostError
 from host.files import gainsfile
 from host.files.runlog import read_run
@@ -108,16 +109,24 @@ def hold(lnk, info, r0, step_rpm, seconds, timeout_s) -> float:
     return max(BAND_MIN_RPM, BAND_NOISE * float(rpms.std()))
 
 
-def run(lnk, info, q23, r0, r1, seconds, band_rpm, output, predicted, settle_s) -> dict:
+def run(lnk, info, q23, r0, r1, seconds, band_rpm, output, predicted, settle_s,
+        points=None) -> dict:
     """The trial: its gains settle at r0 (the step is measured from their own steady state,
     as predicted), the step, the verdict; what happened, as a dict: ``kept``, ``by`` (host,
     board or user), ``why``, the step's figures; ``exit``: the capture's exit status when the
-    user interrupted it (the board reverts when its window ends)."""
+    user interrupted it (the board reverts when its window ends).
+
+    With ``points`` the board tries that gain table (`host.board.table`) instead, and
+    ``q23`` are the gains its grid runs at r1 (what the prediction is of); a kept table is
+    read back whole.  A revert restores whatever ran before, a set or a table, whole."""
     window_ms = min(600_000, round((settle_s + seconds + capture_margin_s() + WINDOW_SPARE_S)
                                    * 1000))
     limit_rpm = max(30.0, 5.0 * abs(r1 - r0))
+    if points is not None:
+        tablemod.send(lnk, points, run=False)  # held for the trial below
     lnk.request(p.T_TRIAL, (*q23, window_ms, round(band_rpm * RPM_ONE),
-                            min(32767, round(limit_rpm * RPM_ONE))))
+                            min(32767, round(limit_rpm * RPM_ONE)),
+                            0 if points is None else 1))
     result = {"from_rpm": r0, "to_rpm": r1, "band_rpm": round(band_rpm, 3),
               "limit_rpm": limit_rpm, "window_ms": window_ms, "run_log": output}
     try:
@@ -152,6 +161,12 @@ def run(lnk, info, q23, r0, r1, seconds, band_rpm, output, predicted, settle_s) 
         return {**result, "kept": False, "by": "host", "why": why}
     if state != TRIAL_KEPT:
         raise HostError(f"board on {lnk.port} did not keep the gains (trial state {state})")
+    if points is not None:
+        running = tablemod.read(lnk)
+        if running is None or running.points != tuple(points):
+            raise HostError(f"board on {lnk.port} kept the trial but reads back "
+                            f"{'no table' if running is None else running.points}, not the "
+                            "table tried")
     return {**result, "kept": True, "by": "host", "why": None}
 
 
@@ -178,7 +193,8 @@ def _fault_text(st: dict, port: str) -> str:
 
 
 def save(lnk, info, q23) -> None:
-    """Stop the wheel, then store the kept gains on the board."""
+    """Stop the wheel, then store the kept gains on the board (a kept table: ``q23`` its first
+    point's gains, which the save names)."""
     settle.wait_steady(lnk, info, "the motor did not come to a standstill", 1.0, 1.0, 30.0,
                        near_rpm=0)
     lnk.request(p.T_SAVE_GAINS, q23)  # stored only if they are the ones running

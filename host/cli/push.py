@@ -1,5 +1,8 @@
 """``host push PORT gains.json``: check the gains, set them on the board, verify, optionally save.
 
+A file with a gain table by speed (gains.json's ``schedule``) sends the table instead of the
+single set (for its chosen method): point by point, read back whole, saved whole.
+
 The file's q23 integers are what is sent (they are what the tuner simulated); another of its
 ``methods`` is quantised with the firmware's own rounding (`firmware.fixedpoint.gain_to_q23`).
 Refused unless ``--force``: margins below the tuner's limits (`host.tuning.engine.Constraints`), a
@@ -15,6 +18,7 @@ import click
 from firmware import protocol_host as protocol
 from firmware.fixedpoint_host import gain_to_q23, q23_to_gain
 from host.board import link as linkmod
+from host.board import table as tablemod
 from host.errors import HostError, NoAnswer, Refused
 from host.files import gainsfile
 from host.tuning.limits import margin_problems
@@ -56,22 +60,29 @@ class ResetWatch:
         return self.evidence is not None
 
 
-def push(lnk: linkmod.Link, q23: tuple[int, int, int], save: bool) -> None:
+def push(lnk: linkmod.Link, q23: tuple[int, int, int], save: bool, points=None) -> None:
     """Set, read back and compare exactly, optionally save; HostError on any mismatch, and on
     a board reset anywhere in the sequence (which would leave other gains running or saved).
 
-    The save names the gains, and the board stores them only if they are the ones it runs.
+    With ``points`` (a gain table, `host.board.table`) the table is sent instead of ``q23``
+    and read back whole.  The save names the gains (a table: its first point's), and the
+    board stores what runs only if that is what the save names.
     """
-    q23 = tuple(q23)
+    q23 = tuple(q23) if points is None else tuple(points[0][1:])
+    sent = "set_gains" if points is None else "table"
     watch = ResetWatch(lnk)
-    lnk.request(protocol.T_SET_GAINS, q23)
-    watch.after("set_gains")
-    back = linkmod.gains(lnk)
-    if watch.after("get_gains"):
-        raise HostError(_reset_message(lnk, watch, q23, False if save else None))
-    if back != q23:
-        raise HostError(f"board on {lnk.port} reads back gains {back} after set_gains {q23}: "
-                        "not applied as sent")
+    if points is None:
+        lnk.request(protocol.T_SET_GAINS, q23)
+    else:
+        tablemod.send(lnk, points, run=True)
+    watch.after(sent)
+    back = _running(lnk, points)
+    if watch.after("get_gains" if points is None else "get_table"):
+        raise HostError(_reset_message(lnk, watch, q23, points, False if save else None))
+    if back != (q23 if points is None else tuple(points)):
+        what = "gains" if points is None else "table"
+        raise HostError(f"board on {lnk.port} reads back {what} {back} after {sent} "
+                        f"{q23 if points is None else tuple(points)}: not applied as sent")
     saved: bool | None = False
     if save:
         try:
@@ -88,25 +99,39 @@ def push(lnk: linkmod.Link, q23: tuple[int, int, int], save: bool) -> None:
                 raise HostError(f"{exc}; the new gains run now but are not saved") from exc
             watch.evidence = watch.evidence or ("save_gains was refused: the board runs other "
                                                 "gains than it read back")
-            raise HostError(_reset_message(lnk, watch, q23, False)) from exc
+            raise HostError(_reset_message(lnk, watch, q23, points, False)) from exc
     if (save and watch.after("save_gains")) or watch.uptime():
-        raise HostError(_reset_message(lnk, watch, q23, saved if save else None))
+        raise HostError(_reset_message(lnk, watch, q23, points, saved if save else None))
 
 
-def _reset_message(lnk: linkmod.Link, watch: ResetWatch, q23: tuple, saved: bool | None) -> str:
+def _running(lnk: linkmod.Link, points):
+    """What the board runs, in the form pushed: its gains, or its table's points (None: no
+    table runs)."""
+    if points is None:
+        return linkmod.gains(lnk)
+    running = tablemod.read(lnk)
+    return None if running is None else running.points
+
+
+def _reset_message(lnk: linkmod.Link, watch: ResetWatch, q23: tuple, points,
+                   saved: bool | None) -> str:
     """What a reset during the push left: the gains the board runs now, and what was saved
     (``saved`` None: no save was asked for)."""
+    pushed = q23 if points is None else tuple(points)
+    what = "gains" if points is None else "table"
     try:
-        now = linkmod.gains(lnk)
+        now = _running(lnk, points)
+        other = f"other gains {linkmod.gains(lnk)}" if now is None else f"other {what} {now}"
     except HostError:
-        now = None
-    if now == q23:
-        runs = "runs the pushed gains"
+        now = other = None
+    if now == pushed:
+        runs = f"runs the pushed {what}"
     else:
-        runs = "runs gains that could not be read" if now is None else f"runs other gains {now}"
-    done = saved is not False and now == q23
+        runs = f"runs {what} that could not be read" if other is None else f"runs {other}"
+    done = saved is not False and now == pushed
     stored = ("" if saved is None else
-              f", and {'they' if now == q23 else 'the pushed gains'} are"
+              f", and {'they' if now == pushed else f'the pushed {what}'} "
+              f"{'are' if points is None or now == pushed else 'is'}"
               f"{'' if saved else ' not'} saved")
     return (f"board on {lnk.port} reset during the push ({watch.evidence}): it {runs}"
             f"{stored}" + ("" if done else "; push again"))
@@ -126,7 +151,8 @@ def _reset_message(lnk: linkmod.Link, watch: ResetWatch, q23: tuple, saved: bool
 @click.option("--baud", default=115200, show_default=True, help="Line rate (ignored by USB CDC).")
 def command(port: str, gains_path: str, method: str | None, save: bool, force: bool,
             model_path: str | None, baud: int) -> None:
-    """Validate GAINS.JSON, set its gains on the board at PORT and verify them.
+    """Validate GAINS.JSON, set its gains (or its gain table by speed) on the board at PORT and
+    verify them.
 
     The gains run at once (the firmware switches bumplessly); --save makes them survive a
     reset.  Refused unless --force: margins below 6 dB / 30 deg on the model they were tuned
@@ -135,6 +161,8 @@ def command(port: str, gains_path: str, method: str | None, save: bool, force: b
     """
     gains = gainsfile.read(gains_path)
     name, q23 = gainsfile.choose(gains, method)
+    # the file's table goes with its chosen method; another method is one set
+    points = gainsfile.table(gains) if name == gains.method else None
     what = f"{gains_path} (method {name})"
     row = dict(gains.methods[name])
     if model_path is not None:  # the margins of what is pushed, on the model it names
@@ -158,9 +186,16 @@ def command(port: str, gains_path: str, method: str | None, save: bool, force: b
         if info.rate_hz != gains.rate_hz:
             _refuse_or_warn([f"tuned for {gains.rate_hz} Hz, the board runs {info.rate_hz} Hz"],
                             force, what)
-        push(lnk, q23, save)
-    click.echo(f"{port}: method {name}, verified" + (", saved" if save else
-                                                       ", not saved (--save to keep)"))
+        push(lnk, q23, save, points)
+    click.echo(f"{port}: method {name}" + ("" if points is None else
+                                           f", a table of {len(points)} points by setpoint")
+               + ", verified" + (", saved" if save else ", not saved (--save to keep)"))
+    if points is not None:
+        for pt in points:
+            click.echo(f"  at {pt[0] / 16:g} rpm: " + "  ".join(
+                f"{k} {q23_to_gain(v):.9g}" for k, v in zip(("kp", "ki", "kd"), pt[1:],
+                                                             strict=True)))
+        click.echo("  the single set below stays in the file for firmware without tables:")
     for key, value in zip(("kp", "ki", "kd"), q23, strict=True):
         click.echo(f"  {key} = {q23_to_gain(value):.9g}  ({key}_q23 {value})")
     for key, unit in (("gain_margin_db", "dB"), ("phase_margin_deg", "deg")):

@@ -1,4 +1,5 @@
-"""``host status PORT``: the board's firmware version, gains, faults and link counters."""
+"""``host status PORT``: the board's firmware version, gains (and the gain table by speed, if
+one runs: the gains shown are then its entry in force), faults and link counters."""
 
 from __future__ import annotations
 
@@ -19,6 +20,7 @@ def format_status(s: dict) -> str:
         f"control rate {s['rate_hz']} Hz, up {s['uptime_s']:.1f} s",
         f"mode      {s['mode_name']}",
         f"gains     kp {g['kp']:.6g}  ki {g['ki']:.6g}  kd {g['kd']:.6g}  ({s['gains_from']})",
+        f"schedule  {s['schedule_text']}",
         f"hall      last state {hall_text(s['hall'])}",
         f"limits    setpoint <= {c['setpoint_max_rpm']} rpm, over-speed cut "
         f"{c['overspeed_rpm']} rpm, duty <= {c['duty_max_pct']} %, host silence "

@@ -2,7 +2,10 @@
 
 The board runs the gains under its own supervisor (firmware/trial.py) for a window and reverts
 to the gains it ran before unless the host says KEEP in time, so a dead laptop or a pulled
-cable cannot leave untried gains on the wheel.  In the window the host steps the setpoint from
+cable cannot leave untried gains on the wheel.  A file with a gain table by speed
+(gains.json's ``schedule``) tries the table for its chosen method: the step is predicted with
+the gains the table runs at the step's setpoint, and a revert restores whatever ran before,
+a set or a table, whole.  In the window the host steps the setpoint from
 the held speed R0 by ``--step-rpm``, compares the measured step with what the tuner predicts for
 these gains on MODEL.json (`host.tuning.engine.evaluate`, the board's own fixed-point loop), and
 keeps the gains only within `TOLERANCE`.  Exit 0: kept; 3: reverted (one line says why); 1: an
@@ -57,6 +60,8 @@ def command(port, gains_path, model_path, method, from_rpm, step_rpm, seconds, s
     (exit 0: kept, 3: reverted)."""
     gains = gainsfile.read(gains_path)
     name, q23 = gainsfile.choose(gains, method)
+    # the file's table goes with its chosen method; another method is one set
+    points = gainsfile.table(gains) if name == gains.method else None
     if not (math.isfinite(step_rpm) and step_rpm != 0):
         raise HostError(f"--step-rpm {step_rpm:g} must be a non-zero speed change")
     with linkmod.Link(port, baud) as lnk:
@@ -71,21 +76,24 @@ def command(port, gains_path, model_path, method, from_rpm, step_rpm, seconds, s
         r1 = r0 + step_rpm
         motion.check_setpoint(r0, config, "--from-rpm")
         motion.check_setpoint(r1, config, "the step's setpoint")
+        if points is not None:  # the step runs the grid's entry for r1 (the setpoint)
+            q23 = entry_gains(points, r1)
         predicted, margins = _checks(model_path, gains, q23, r0, r1, seconds, force)
         failed = True
         try:
             band = trial.hold(lnk, info, r0, step_rpm, seconds, settle_timeout_s)
             result = trial.run(lnk, info, q23, r0, r1, seconds, band, output, predicted,
-                               settle_timeout_s)
+                               settle_timeout_s, points)
             failed = "exit" in result  # interrupted: put to rest as after an error
         finally:
             settle.finish(lnk, stop_test=False, failed=failed)
         if "exit" in result:
             raise click.exceptions.Exit(result["exit"])
         if result["kept"] and save:
-            trial.save(lnk, info, q23)
+            trial.save(lnk, info, q23 if points is None else points[0][1:])
     result.update(method=name, gains_q23=list(q23), margins=margins, saved=bool(
-        result["kept"] and save), tolerance=trial.TOLERANCE)
+        result["kept"] and save), tolerance=trial.TOLERANCE,
+        table=None if points is None else [list(pt) for pt in points])
     if as_json:
         click.echo(json.dumps(result))
     else:
@@ -93,6 +101,17 @@ def command(port, gains_path, model_path, method, from_rpm, step_rpm, seconds, s
     if not result["kept"]:
         click.echo(f"host: trial reverted: {result['why']}", err=True)
         raise click.exceptions.Exit(REVERTED)
+
+
+def entry_gains(points, rpm: float) -> tuple[int, int, int]:
+    """The q23 gains a table's grid runs at the setpoint ``rpm`` (firmware/schedule.py's
+    rule): a step from a steady state to ``rpm`` runs these from its first control period
+    (with the board's setpoint slew at 0, its default), so it is predicted as one set."""
+    from firmware.fixedpoint_host import rpm_to_q4
+    from firmware.schedule import grid, index, steps
+
+    rpm_q4 = tuple(pt[0] for pt in points)
+    return grid(points)[index(rpm_q4, steps(len(points)), rpm_to_q4(rpm))]
 
 
 def _checks(model_path, gains, q23, r0, r1, seconds, force):
@@ -119,6 +138,8 @@ def _gains_text(gains: gainsfile.Gains) -> str:
 def _print(port: str, name: str, q23, r: dict) -> None:
     gains = "  ".join(f"{k} {q23_to_gain(v):.6g}" for k, v in zip(("kp", "ki", "kd"), q23,
                                                                   strict=True))
+    if r.get("table"):
+        gains = f"a table of {len(r['table'])} points; at the step's setpoint {gains}"
     click.echo(f"{port}: trial of method {name} ({gains}) at {r['from_rpm']:g} -> "
                f"{r['to_rpm']:g} rpm: " + ("kept" + (", saved" if r["saved"] else "")
                                             if r["kept"] else "reverted"))

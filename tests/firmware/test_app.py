@@ -940,7 +940,7 @@ def test_a_kept_trial_keeps_its_gains():
     rig = _trial_rig("trialkeep")
     try:
         trial = (gain_to_q23(0.003), gain_to_q23(0.015), 0)
-        rig.ok(p.T_TRIAL, trial + (5000, 3 * RPM_ONE, 60 * RPM_ONE))
+        rig.ok(p.T_TRIAL, trial + (5000, 3 * RPM_ONE, 60 * RPM_ONE, 0))
         rig.step(100)
         assert _trial_state(rig) == (TRIAL_RUNNING, R_NONE)
         assert rig.ok(p.T_GET_GAINS) == trial
@@ -957,7 +957,7 @@ def test_unstable_trial_gains_are_reverted_by_the_board_itself():
     rig = _trial_rig("trialbad")
     try:
         rig.ok(p.T_TRIAL, (gain_to_q23(0.5), gain_to_q23(0.5), 0, 20000, 3 * RPM_ONE,
-                           100 * RPM_ONE))
+                           100 * RPM_ONE, 0))
         rig.ok(p.T_SET_SETPOINT, (160 * RPM_ONE,))  # the host's small step
         steps = 0
         while _trial_state(rig)[0] == TRIAL_RUNNING:
@@ -978,16 +978,16 @@ def test_a_trial_reverts_when_nobody_keeps_it_or_the_run_stops():
     rig = _trial_rig("trialend", comm_timeout_ms=60_000)
     try:
         trial = (gain_to_q23(0.003), gain_to_q23(0.012), 0)
-        rig.ok(p.T_TRIAL, trial + (1000, 3 * RPM_ONE, 60 * RPM_ONE))  # a 1 s window
+        rig.ok(p.T_TRIAL, trial + (1000, 3 * RPM_ONE, 60 * RPM_ONE, 0))  # a 1 s window
         rig.step(250)
         assert _trial_state(rig) == (TRIAL_REVERTED, R_TIMEOUT)
         assert rig.ok(p.T_GET_GAINS) == _GAINS
-        rig.ok(p.T_TRIAL, trial + (60000, 3 * RPM_ONE, 60 * RPM_ONE))
+        rig.ok(p.T_TRIAL, trial + (60000, 3 * RPM_ONE, 60 * RPM_ONE, 0))
         rig.step(10)
         rig.ok(p.T_SET_SETPOINT, (0,))  # a stop ends the run the gains were tried in
         assert _trial_state(rig) == (TRIAL_REVERTED, R_STOPPED)
         assert rig.ok(p.T_GET_GAINS) == _GAINS
-        assert rig.request(p.T_TRIAL, trial + (5000, 48, 960)) == (
+        assert rig.request(p.T_TRIAL, trial + (5000, 48, 960, 0)) == (
             "nak", p.E_OUT_OF_RANGE, p.NO_FIELD)  # no speed held
     finally:
         _done(rig)
@@ -997,7 +997,7 @@ def test_a_silent_host_reverts_a_trial():
     rig = _trial_rig("trialsilent", comm_timeout_ms=500)
     try:
         trial = (gain_to_q23(0.003), gain_to_q23(0.012), 0)
-        rig.ok(p.T_TRIAL, trial + (60000, 3 * RPM_ONE, 60 * RPM_ONE))
+        rig.ok(p.T_TRIAL, trial + (60000, 3 * RPM_ONE, 60 * RPM_ONE, 0))
         rig.step(150)  # 0.75 s without a frame
         assert _trial_state(rig) == (TRIAL_REVERTED, R_SILENCE)
         assert rig.app.pid.gains_q23() == _GAINS
@@ -1009,7 +1009,7 @@ def test_the_control_step_with_a_trial_running_allocates_nothing():
     rig = _trial_rig("trialalloc")
     try:
         rig.ok(p.T_TRIAL, (gain_to_q23(0.003), gain_to_q23(0.012), 0, 60000, 3 * RPM_ONE,
-                           60 * RPM_ONE))
+                           60 * RPM_ONE, 0))
         rig.step(2)
         _locked_ticks(rig, 300, "control step in a trial")
         assert _trial_state(rig)[0] == TRIAL_RUNNING

@@ -1,0 +1,66 @@
+"""A gain table by speed on the board: send it point by point, read back the one that runs.
+
+Points are the board's integers, ``(rpm_q4, kp_q23, ki_q23, kd_q23)`` (`firmware.schedule`,
+`host.files.gainsfile.table`).  `send` loads them in order with ``table`` frames; the last one
+makes the board build the grid and either run the table at once (``run``: it replaces the
+running gains, as set_gains does) or hold it for a trial (``trial`` with its ``table`` byte).
+`read` asks ``get_table`` for each point of the table in force.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from firmware import protocol_host as p
+from host.board import link as linkmod
+from host.errors import Refused
+
+FIELDS = ("run", "index", "count", "rpm_q4", "kp_q23", "ki_q23", "kd_q23")
+
+
+@dataclass(frozen=True)
+class Running:
+    """The table the board runs: its points and the grid entry in force (None before the
+    control loop has picked one)."""
+
+    points: tuple[tuple[int, int, int, int], ...]
+    entry: int | None
+
+
+def send(lnk: linkmod.Link, points, run: bool) -> None:
+    """Load ``points`` on the board; HostError (Refused) naming the point it refused."""
+    n = len(points)
+    for i, pt in enumerate(points):
+        try:
+            lnk.request(p.T_TABLE, (1 if run else 0, i, n, *pt))
+        except Refused as exc:
+            raise Refused(f"{exc} (table point {i} of {n}: rpm_q4 {pt[0]}, kp_q23 {pt[1]}, "
+                          f"ki_q23 {pt[2]}, kd_q23 {pt[3]})", exc.error) from exc
+
+
+def read(lnk: linkmod.Link) -> Running | None:
+    """The table the board runs (or has staged), None when it runs one gain set.  None too
+    from firmware without tables (it does not know get_table)."""
+    try:
+        first = lnk.request(p.T_GET_TABLE, (0,))
+    except Refused as exc:
+        if exc.error == p.E_UNKNOWN_TYPE:
+            return None
+        raise
+    n, entry = first[0], first[1]
+    if n == 0:
+        return None
+    rows = [first] + [lnk.request(p.T_GET_TABLE, (i,)) for i in range(1, n)]
+    return Running(tuple(tuple(r[2:6]) for r in rows), None if entry == p.ENTRY_NONE else entry)
+
+
+def describe(running: Running | None) -> str:
+    """One line: what the board's table is (for `host status`)."""
+    if running is None:
+        return "none (one gain set)"
+    rpms = ", ".join(f"{pt[0] / 16:g}" for pt in running.points)
+    from firmware.schedule import steps
+
+    entries = (len(running.points) - 1) * steps(len(running.points)) + 1
+    at = "not yet running" if running.entry is None else f"entry {running.entry} of {entries}"
+    return f"{len(running.points)} points at {rpms} rpm, by setpoint ({at})"
