@@ -62,9 +62,17 @@ COMMANDS = {  # period -> (type, values): what a host sends during a tuning sess
     320: (p.T_STATUS, ()),
     390: (p.T_PING, ()),
 }
+# The same session with a gain table (three points) in place of the gains: the table's code
+# (firmware/schedule.py, firmware/table.py) and its grid load only then.
+TABLE = ((rpm_to_q4(150), *GAINS), (rpm_to_q4(200), GAINS[0] * 2, GAINS[1], 0),
+         (rpm_to_q4(250), GAINS[0] * 3, GAINS[1] * 2, 0))
+TABLE_COMMANDS = {k: v for k, v in COMMANDS.items() if k != 2}
+TABLE_COMMANDS.update({2: (p.T_TABLE, (1, 0, 3, *TABLE[0])), 4: (p.T_TABLE, (1, 1, 3, *TABLE[1])),
+                       5: (p.T_TABLE, (1, 2, 3, *TABLE[2])), 300: (p.T_SAVE_GAINS, GAINS)})
+TABLE_RAM = 4 * 1024  # what a table in use may add on a 32-bit board (code and grid)
 
 
-def _lockstep_input() -> tuple[bytes, dict[int, int]]:
+def _lockstep_input(commands: dict) -> tuple[bytes, dict[int, int]]:
     """The T messages of PERIODS periods (edges of the wheel, the commands), then Q."""
     edge_us = 10_000_000 // (WHEEL_RPM * POLE_PAIRS)  # 6 edges per electrical turn
     out = bytearray()
@@ -78,8 +86,8 @@ def _lockstep_input() -> tuple[bytes, dict[int, int]]:
             edges.append((next_edge, FORWARD_SEQUENCE[sector]))
             next_edge += edge_us
         rx = b""
-        if k in COMMANDS:
-            ftype, values = COMMANDS[k]
+        if k in commands:
+            ftype, values = commands[k]
             seqs[k] = k & 0xFF
             rx = p.pack_command(ftype, seqs[k], values)
         out += struct.pack("<cIBB", b"T", now, 0, len(edges))
@@ -111,9 +119,10 @@ def board_dir(tmp_path):
     return tmp_path
 
 
-def test_the_firmware_as_host_flash_installs_it_runs_on_a_board_sized_heap(board_dir,
+@pytest.mark.parametrize("commands", [COMMANDS, TABLE_COMMANDS], ids=["gains", "table"])
+def test_the_firmware_as_host_flash_installs_it_runs_on_a_board_sized_heap(board_dir, commands,
                                                                           record_property):
-    stdin, seqs = _lockstep_input()
+    stdin, seqs = _lockstep_input(commands)
     boot = BOOT.replace("CONN_ID", str(CONN_ID))
     proc = subprocess.run([find_micropython(), "-X", f"heapsize={HEAP}", "-c", boot],
                           cwd=board_dir, env={"MICROPYPATH": str(board_dir)}, input=stdin,
@@ -122,7 +131,7 @@ def test_the_firmware_as_host_flash_installs_it_runs_on_a_board_sized_heap(board
     assert proc.returncode == 0, err + proc.stdout[-400:].decode(errors="replace")
     frames = _board_frames(proc.stdout)
     replies = {(s, t) for t, s, _ in frames if t in (p.T_ACK, p.T_NAK)}
-    for k, (ftype, _values) in COMMANDS.items():
+    for k, (ftype, _values) in commands.items():
         assert (seqs[k], p.T_ACK) in replies, (k, ftype, "no ACK", sorted(replies))
     telemetry = [f for f in frames if f[0] == p.T_TELEM_EXT]
     assert len(telemetry) >= PERIODS - 10
@@ -194,3 +203,25 @@ def test_a_boards_firmware_keeps_within_its_budget_on_the_32_bit_port(board, tmp
     (docs/firmware.md, "RAM") costs ~5 KB at once and fails here."""
     got = _resident(board, tmp_path)
     assert got["resident_bytes"] <= BUDGET, got
+
+
+def _table_frames() -> list[bytes]:
+    """bench ram's session with a running, saved gain table in place of set_gains."""
+    cmds = [(p.T_STREAM, (p.STREAM_EXT, 1))]
+    cmds += [(p.T_TABLE, (1, i, len(TABLE), *TABLE[i])) for i in range(len(TABLE))]
+    cmds += [(p.T_SAVE_GAINS, GAINS), (p.T_STATUS, ()), (p.T_PING, ())]
+    return [p.pack_command(t, seq + 1, v) for seq, (t, v) in enumerate(cmds)]
+
+
+def test_a_gain_table_in_use_costs_at_most_its_allowance_on_the_32_bit_port(tmp_path,
+                                                                            monkeypatch):
+    """Tables cost a board that never runs one nothing but their frames' handling; once one
+    runs, its modules and grid load (docs/firmware.md, "Gain scheduling")."""
+    from bench import bench_ram
+
+    without = _resident("rp2", tmp_path / "gains")
+    monkeypatch.setattr(bench_ram, "frames", _table_frames)  # bench ram's boot, with a table
+    used = _resident("rp2", tmp_path / "table")
+    cost = used["resident_bytes"] - without["resident_bytes"]
+    print(f"rp2: a gain table in use adds {cost} bytes, {used['qstr_count']} names")
+    assert 0 < cost <= TABLE_RAM, (cost, used)
