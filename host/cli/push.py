@@ -74,7 +74,13 @@ def push(lnk: linkmod.Link, q23: tuple[int, int, int], save: bool, points=None) 
     if points is None:
         lnk.request(protocol.T_SET_GAINS, q23)
     else:
-        tablemod.send(lnk, points, run=True)
+        try:
+            tablemod.send(lnk, points, run=True)
+        except Refused as exc:  # a reset between two points: the new boot has none begun
+            if watch.after(sent):
+                raise HostError(_reset_message(lnk, watch, q23, points,
+                                               False if save else None)) from exc
+            raise
     watch.after(sent)
     back = _running(lnk, points)
     if watch.after("get_gains" if points is None else "get_table"):
@@ -129,10 +135,13 @@ def _reset_message(lnk: linkmod.Link, watch: ResetWatch, q23: tuple, points,
     else:
         runs = f"runs {what} that could not be read" if other is None else f"runs {other}"
     done = saved is not False and now == pushed
-    stored = ("" if saved is None else
-              f", and {'they' if now == pushed else f'the pushed {what}'} "
-              f"{'are' if points is None or now == pushed else 'is'}"
-              f"{'' if saved else ' not'} saved")
+    if saved is None:
+        stored = ""
+    elif points is None:
+        stored = (f", and {'they' if now == pushed else 'the pushed gains'} are"
+                  f"{'' if saved else ' not'} saved")
+    else:
+        stored = f", and the pushed table is{'' if saved else ' not'} saved"
     return (f"board on {lnk.port} reset during the push ({watch.evidence}): it {runs}"
             f"{stored}" + ("" if done else "; push again"))
 

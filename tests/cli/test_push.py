@@ -300,3 +300,60 @@ def test_push_with_the_model_checks_the_margins_of_what_it_pushes(tmp_path):
         r = run("push", peer.path, good, "--model", model)
         assert r.returncode == 0, r.stderr
         assert peer.gains == (244409, 114790, 41133) and f"dB (on {model})" in r.stdout
+
+
+# ---- issue 15 item 4: a file with a gain table pushes the table (the real firmware, emulated) ----
+
+TABLE = [{"rpm": 150.0, "kp_q23": 16_000, "ki_q23": 80_000, "kd_q23": 0},
+         {"rpm": 200.0, "kp_q23": 20_000, "ki_q23": 90_000, "kd_q23": 300},
+         {"rpm": 250.0, "kp_q23": 26_000, "ki_q23": 95_000, "kd_q23": 300}]
+
+
+def _table_file(tmp_path) -> str:
+    import dataclasses
+
+    zn = method_row(0.004, 0.01, 0.0001)
+    return _file(tmp_path, dataclasses.replace(gains(methods={"zn-pid": zn}),
+                                               schedule={"by": "setpoint", "points": TABLE}),
+                 "table.json")
+
+
+def test_a_table_is_pushed_verified_saved_and_replaced_by_another_method(tmp_path):
+    from hil_sim.emulator import Emulator
+    from host.board.link import Link
+    from host.board.state import read_status
+    from host.files import gainsfile as gf
+
+    path = _table_file(tmp_path)
+    points = gf.table(gf.read(path))
+    with Emulator(seed=2, speed=4.0) as sim:
+        r = run("push", sim.port, path, "--save")
+        assert r.returncode == 0, r.stderr
+        assert "a table of 3 points by setpoint, verified, saved" in r.stdout
+        assert "at 200 rpm: kp 0.00238418579" in r.stdout
+        from firmware.table import pack
+
+        assert (sim.board_dir / "gains.bin").read_bytes() == pack(points)
+        with Link(sim.port) as lnk:
+            st = read_status(lnk)
+        assert [pt["kp_q23"] for pt in st["schedule"]["points"]] == [16_000, 20_000, 26_000]
+        r = run("push", sim.port, path, "--method", "zn-pid")  # another method: one set
+        assert r.returncode == 0, r.stderr and "table" not in r.stdout
+        with Link(sim.port) as lnk:
+            st = read_status(lnk)
+        assert st["schedule"] is None and st["gains"]["kp_q23"] == round(0.004 * 2**23)
+
+
+def test_a_reset_during_a_table_push_is_reported(tmp_path):
+    from firmware import protocol as p
+    from hil_sim.emulator import Emulator
+
+    path = _table_file(tmp_path)
+    with Emulator(seed=2, speed=4.0) as sim:
+        sim.wait_until(4.0)  # an uptime to go back from
+        trap = ResetOn(sim, p.T_TABLE, nth=2)  # the second point is lost in a reset
+        r = run("push", sim.port, path, "--save")
+        assert trap.done
+    # the retry of point 1 reached a new boot, which had no table begun and refused the point
+    one_line_error(r, "reset during the push", "boot frame came before the reply to table",
+                   "runs other gains", "the pushed table is not saved", "push again")
