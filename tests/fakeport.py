@@ -22,11 +22,13 @@ def ack(ftype: int, seq: int, values: tuple = ()) -> list[tuple[float, bytes]]:
 
 
 def board(ftype: int, seq: int, values: tuple) -> list[tuple[float, bytes]]:
-    """A board that ACKs everything at once (ping and get_gains with fixed replies)."""
+    """A board that ACKs everything at once (ping, get_gains and get_table with fixed replies)."""
     if ftype == p.T_PING:
         return ack(ftype, seq, (p.VERSION, 0, 1, 0, 200, p.MAX_FRAME, 1))
     if ftype == p.T_GET_GAINS:
         return ack(ftype, seq, (1, 2, 3))
+    if ftype == p.T_GET_TABLE:
+        return ack(ftype, seq, (0, p.ENTRY_NONE, 0, 0, 0, 0))  # one gain set runs
     return ack(ftype, seq)
 
 

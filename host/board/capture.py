@@ -19,7 +19,7 @@ import click
 from firmware import protocol_host as protocol
 from firmware.fixedpoint_host import q23_to_gain
 from host.board import link as linkmod
-from host.board import telemetry
+from host.board import table, telemetry
 from host.errors import DataLost, HostError
 from host.files.runlog import BASIC_COLUMNS, EXTENDED_COLUMNS, RunLogWriter
 
@@ -116,12 +116,14 @@ class Capture:
 def board_meta(lnk: linkmod.Link, info: linkmod.BoardInfo, decimation: int, ext: bool) -> dict:
     """The run log's header: the board, its gains and the stream's settings."""
     kp, ki, kd = linkmod.gains(lnk)
+    gain_table = table.meta(table.read(lnk))  # under a table, the gains are its entry's now
     return {"firmware_version": info.firmware_version, "protocol_version": info.protocol_version,
             "rate_hz": info.rate_hz, "decimation": decimation,
             "frame_rate_hz": info.rate_hz / decimation,
             "telemetry": "extended" if ext else "basic",
             "kp_q23": kp, "ki_q23": ki, "kd_q23": kd,
             "kp": q23_to_gain(kp), "ki": q23_to_gain(ki), "kd": q23_to_gain(kd),
+            **({} if gain_table is None else {"gain_table": gain_table}),
             "start_time": datetime.datetime.now(timezone.utc).isoformat(timespec="seconds"),
             "port": lnk.port, "baud": lnk.baud}
 

@@ -54,6 +54,25 @@ def read(lnk: linkmod.Link) -> Running | None:
     return Running(tuple(tuple(r[2:6]) for r in rows), None if entry == p.ENTRY_NONE else entry)
 
 
+def entry_gains(points, rpm: float) -> tuple[int, int, int]:
+    """The q23 gains a table's grid runs at the setpoint ``rpm`` (firmware/schedule.py's rule).
+    A setpoint step from a steady state to ``rpm`` runs these from its first control period
+    (with the board's setpoint slew at 0, its default), so it is predicted as one set."""
+    from firmware.fixedpoint_host import rpm_to_q4
+    from firmware.schedule import grid, index, steps
+
+    rpm_q4 = tuple(pt[0] for pt in points)
+    return grid(points)[index(rpm_q4, steps(len(points)), rpm_to_q4(rpm))]
+
+
+def meta(running: Running | None) -> str | None:
+    """A run log's ``gain_table`` metadata: ``rpm_q4:kp_q23:ki_q23:kd_q23`` per point, space
+    separated (None: one gain set runs)."""
+    if running is None:
+        return None
+    return " ".join(":".join(str(v) for v in pt) for pt in running.points)
+
+
 def describe(running: Running | None) -> str:
     """One line: what the board's table is (for `host status`)."""
     if running is None:

@@ -29,7 +29,7 @@ import click
 from firmware import protocol_host as protocol
 from firmware.fixedpoint import RPM_MAX_Q4, RPM_ONE
 from host import faults, plots
-from host.board import capture, experiments, motion, settle
+from host.board import capture, experiments, motion, settle, table
 from host.board import link as linkmod
 from host.errors import HostError
 from host.files.runlog import read_run
@@ -139,6 +139,9 @@ def command(port: str, rpm: float | None, from_rpm: float, hill_duty: float | No
             motion.check_setpoint(rpm, config)
         motion.check_setpoint(from_rpm, config, "--from-rpm")
         q23 = tuple(lnk.request(protocol.T_GET_GAINS))  # the gains the prediction is of
+        running = table.read(lnk)  # under a gain table: those of its entry for the step's
+        if running is not None:  # setpoint (the hill's: the speed held)
+            q23 = table.entry_gains(running.points, from_rpm if rpm is None else rpm)
         if hill_duty is None:
             meta: dict = {"test": "step", "step_rpm": rpm}
             watch: experiments.StepWatch | experiments.HillWatch = experiments.StepWatch(

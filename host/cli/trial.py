@@ -23,6 +23,7 @@ from firmware.fixedpoint import RPM_ONE
 from firmware.fixedpoint_host import q23_to_gain
 from host.board import link as linkmod
 from host.board import motion, settle, trial
+from host.board import table as tablemod
 from host.errors import HostError
 from host.files import gainsfile
 from host.tuning.limits import margin_problems
@@ -77,7 +78,7 @@ def command(port, gains_path, model_path, method, from_rpm, step_rpm, seconds, s
         motion.check_setpoint(r0, config, "--from-rpm")
         motion.check_setpoint(r1, config, "the step's setpoint")
         if points is not None:  # the step runs the grid's entry for r1 (the setpoint)
-            q23 = entry_gains(points, r1)
+            q23 = tablemod.entry_gains(points, r1)
         predicted, margins = _checks(model_path, gains, q23, r0, r1, seconds, force)
         failed = True
         try:
@@ -101,17 +102,6 @@ def command(port, gains_path, model_path, method, from_rpm, step_rpm, seconds, s
     if not result["kept"]:
         click.echo(f"host: trial reverted: {result['why']}", err=True)
         raise click.exceptions.Exit(REVERTED)
-
-
-def entry_gains(points, rpm: float) -> tuple[int, int, int]:
-    """The q23 gains a table's grid runs at the setpoint ``rpm`` (firmware/schedule.py's
-    rule): a step from a steady state to ``rpm`` runs these from its first control period
-    (with the board's setpoint slew at 0, its default), so it is predicted as one set."""
-    from firmware.fixedpoint_host import rpm_to_q4
-    from firmware.schedule import grid, index, steps
-
-    rpm_q4 = tuple(pt[0] for pt in points)
-    return grid(points)[index(rpm_q4, steps(len(points)), rpm_to_q4(rpm))]
 
 
 def _checks(model_path, gains, q23, r0, r1, seconds, force):

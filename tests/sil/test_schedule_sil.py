@@ -77,6 +77,7 @@ def test_a_pushed_table_runs_the_grid_entry_of_each_held_speed(port, files):
         meta = read_run(log).meta  # the gains the board ran while it held r0
         ran = tuple(int(meta[k]) for k in ("kp_q23", "ki_q23", "kd_q23"))
         assert ran == g[index(rpm_q4, steps(3), rpm_to_q4(r0))], r0
+        assert meta["gain_table"] == " ".join(":".join(map(str, pt)) for pt in table)
     assert "3 points at 150, 200, 250 rpm, by setpoint" in host("status", port).stdout
 
 
