@@ -122,3 +122,31 @@ def test_root_forms():
     assert GainStore("/").path == "/" + FILE_NAME
     assert GainStore("").path == FILE_NAME
     assert GainStore("/a/b").tmp_path == "/a/b/" + TMP_NAME
+
+
+def test_a_table_record_loads_whole_recovers_and_is_refused_when_damaged():
+    from firmware.table import pack, unpack
+
+    table = ((1600, 1, 2, 3), (3200, 4, 5, -6))
+    rec = pack(table)
+    assert len(rec) == 8 + 14 * 2 and rec[:6] == b"EBTG\x02\x02"
+    assert unpack(rec) == table
+    root = tmpdir("stt")
+    try:
+        s = GainStore(root)
+        s.save(*_GAINS)
+        s.write(rec)  # a table over a gain set
+        s = GainStore(root)
+        assert s.load() == LOADED and s.table == rec and s.gains is None
+        os.remove(root + "/" + FILE_NAME)  # FAT: cut between remove and rename
+        write_file(root + "/" + TMP_NAME, rec)
+        s = GainStore(root)
+        assert s.load() == LOADED and s.table == rec and os.listdir(root) == [FILE_NAME]
+        for i in range(len(rec)):  # any flipped bit: not a record
+            bad = bytearray(rec)
+            bad[i] ^= 0x10
+            write_file(root + "/" + FILE_NAME, bad)
+            s = GainStore(root)
+            assert s.load() == CORRUPT and s.table is None and s.gains is None, i
+    finally:
+        rmdir_all(root)
