@@ -98,9 +98,14 @@ class Schedule:
         self.coeffs = [step_coefficients(g[0], g[1], g[2], rate_hz, d_filter_hz)
                        for g in grid(points)]
         self.at = 0
+        self._x = 1 << 20  # the speed last picked for (none yet: outside every rpm_q4)
 
     def pick(self, x_q4):
-        """The coefficients of the entry for ``x_q4`` (allocation-free; the control step)."""
-        i = index(self.rpm_q4, self.k, x_q4)
-        self.at = i
-        return self.coeffs[i]
+        """The coefficients of the entry for ``x_q4`` (allocation-free; the control step).  A
+        speed held since the last pick costs one comparison."""
+        if x_q4 != self._x:  # the entry first, then the speed: a pick the control IRQ
+            i = index(self.rpm_q4, self.k, x_q4)  # interrupts is done again there
+            self.at = i
+            self._x = x_q4
+            return self.coeffs[i]
+        return self.coeffs[self.at]
