@@ -60,3 +60,39 @@ def test_a_method_unstable_on_the_model_is_not_forced_and_a_failed_step_is_stopp
     text = demo.table(result["gains"], measured)
     assert "(not run: unstable on the model)" in text and "(its step failed)" in text
     assert "lowest measured ITAE: firefly" in text
+
+
+@pytest.mark.parametrize("pays", [False, True])
+def test_the_road_never_jumps_the_duty_and_says_whether_a_schedule_pays(monkeypatch, tmp_path,
+                                                                       pays):
+    calls = []
+    row = {"itae": 0.01, "hill_iae_rpm_s": 0.04, "duty_noise": 0.03, "ms": 1.5,
+           "feasible": True}
+    decision = {"pays": pays, "reason": "the schedule pays: ..." if pays else "one set is enough",
+                "rows": [{"rpm": 100.0, "model": "100", "single": row, "schedule": row},
+                         {"rpm": 137.5, "model": "100|175", "single": row, "schedule": row}]}
+
+    def host(*args, json_out=False):
+        calls.append(args)
+        if args[0] == "tune" and "--schedule" in args:
+            return {"objective": {"schedule_decision": decision}}
+        if args[0] == "tune":
+            (tmp_path / ("gains_small.json" if "--from-rpm" in args else "gains.json")
+             ).write_text(json.dumps(GAINS))
+        return dict(MEASURED) if json_out else None
+
+    monkeypatch.setattr(demo, "host", host)
+    monkeypatch.setattr(demo, "start_sim", lambda plant, speed: (None, "/dev/fake"))
+    monkeypatch.setattr(demo, "stop_sim", lambda proc: None)
+    small = argparse.Namespace(from_rpm=200.0, rpm=210.0, seconds=2.0)
+    result = demo.run_chain("road", tmp_path, 2.0, 250.0, small, wanted=("firefly",))
+    excites = [c for c in calls if c[0] == "excite"]
+    assert len(excites) == 1 and "--closed-loop" in excites[0]
+    survey = [i for i, c in enumerate(calls) if c[0] == "survey"]
+    first_push = min(i for i, c in enumerate(calls) if c[0] == "push")
+    assert len(survey) == 1 and survey[0] < first_push  # on the board's untuned loop
+    pushed_table = [c for c in calls if c[0] == "push" and "gains_schedule.json" in c[2]]
+    assert bool(pushed_table) == pays and (not pays or calls.index(pushed_table[0]) == len(
+        calls) - 1)  # the table last, so no later push replaces it
+    text = demo.schedule_table(result["schedule"])
+    assert "100|175" in text and text.endswith(f"decision: {decision['reason']}")
