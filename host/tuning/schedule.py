@@ -3,7 +3,8 @@ scored on the board's scheduled loop, and the rule that says whether the schedul
 
 A survey gives one model per speed; `host tune --schedule` tunes each for the ride at its own
 speed (the table's points) and, here, searches the one gain set best over all of them
-(`single_search`: the sum over speeds of the ride cost relative to that speed's own best).
+(`single_search`: the sum over speeds of the ride cost relative to that of the speed's own
+set).
 `figures_single` and `figures_schedule` score both at every surveyed speed, on that speed's
 model, and halfway between two, on the mean of their models (`mean_plant`): the ride's small
 step, hill and duty noise from that operating point, the schedule run as the firmware runs it
@@ -97,19 +98,19 @@ def single_search(problems: Sequence[engine.Problem], own: Sequence[np.ndarray],
     tuned: its reference, hard limits as penalties): the lowest sum over speeds of the cost
     relative to that of the speed's ``own`` set, among the firefly's optimum over the union
     of the speeds' default bounds and the ``own`` sets themselves."""
-    plain = list(problems)
+    problems = list(problems)
     sets = np.vstack([np.atleast_2d(g) for g in own])
-    if len(plain) != sets.shape[0] or not plain:
+    if len(problems) != sets.shape[0] or not problems:
         raise ValueError("a single set needs one own set per speed")
-    scale = np.array([engine.evaluate(p, g[None, :]).cost[0] for p, g in zip(plain, sets,
-                                                                            strict=True)])
+    scale = np.array([engine.evaluate(p, g[None, :]).cost[0]
+                      for p, g in zip(problems, sets, strict=True)])
     if not np.all(np.isfinite(scale) & (scale > 0)):
         raise ValueError("a speed's own set has no finite ride cost")
 
     def cost(g: np.ndarray) -> np.ndarray:
-        return sum(engine.evaluate(p, g).cost / c for p, c in zip(plain, scale, strict=True))
+        return sum(engine.evaluate(p, g).cost / c for p, c in zip(problems, scale, strict=True))
 
-    bounds = [engine.default_bounds(p) for p in plain]
+    bounds = [engine.default_bounds(p) for p in problems]
     union = firefly.Bounds.from_ranges(np.min([b.lower for b in bounds], axis=0),
                                        np.max([b.upper for b in bounds], axis=0))
     found = firefly.minimise(cost, union, settings, seed, progress).gains
@@ -117,27 +118,32 @@ def single_search(problems: Sequence[engine.Problem], own: Sequence[np.ndarray],
     return sets[int(np.argmin(cost(sets)))]
 
 
+def table(points: Sequence[Point]) -> list[tuple[int, int, int, int]]:
+    """The points as the board takes them: (rpm_q4, kp_q23, ki_q23, kd_q23)."""
+    from firmware.fixedpoint_host import rpm_to_q4
+
+    return [(rpm_to_q4(p.rpm), *p.q23) for p in points]
+
+
 def grid(points: Sequence[Point], config: loopconfig.LoopConfig):
     """The firmware's grid for the table ``points`` (`firmware.schedule`): its entries'
     gains (G, 3) q23, their `loopconfig.SwarmGains` and the table as `closedloop.simulate`
     takes it (steps per segment, points, their rpm_q4...)."""
     from firmware import schedule as fw
-    from firmware.fixedpoint_host import rpm_to_q4
 
-    table = [(rpm_to_q4(p.rpm), *p.q23) for p in points]
-    q = np.array(fw.grid(table), dtype=np.int64)
-    sched = np.array([fw.steps(len(table)), len(table), *(t[0] for t in table)], np.int64)
+    t = table(points)
+    q = np.array(fw.grid(t), dtype=np.int64)
+    sched = np.array([fw.steps(len(t)), len(t), *(p[0] for p in t)], np.int64)
     return q, loopconfig.swarm_gains(q[:, 0], q[:, 1], q[:, 2], config), sched
 
 
 def held(points: Sequence[Point], rpm_q4: int) -> np.ndarray:
     """The gains (kp, ki, kd) the schedule runs at a steady setpoint ``rpm_q4``."""
     from firmware import schedule as fw
-    from firmware.fixedpoint_host import rpm_to_q4
 
-    table = [(rpm_to_q4(p.rpm), *p.q23) for p in points]
-    entry = fw.index(tuple(t[0] for t in table), fw.steps(len(table)), rpm_q4)
-    return np.array(fw.grid(table)[entry], float) / float(1 << 23)
+    t = table(points)
+    entry = fw.index(tuple(p[0] for p in t), fw.steps(len(t)), rpm_q4)
+    return np.array(fw.grid(t)[entry], float) / float(1 << 23)
 
 
 def figures_single(problem: engine.Problem, gains: np.ndarray) -> Figures:
