@@ -179,8 +179,8 @@ def _report(points, single, rows, decision) -> list[str]:
     lines.append("units: step ITAE s^2 (of e/r, the ride's 5 % step), hill IAE rpm s, duty noise "
                  "std; model A|B: between two surveyed speeds, the mean of their models")
     lines.append(f"decision: {decision.reason} (rule: at least {100 * schedule.MARGIN:g} % "
-                 "better on the step, the hill or the duty noise somewhere, nowhere more than "
-                 f"{100 * schedule.TOLERANCE:g} % worse on any, every hard limit met; "
+                 "better on the step or the hill somewhere, nowhere more than "
+                 f"{100 * schedule.TOLERANCE:g} % worse on either, every hard limit met; "
                  "differences within the speed's 1/16 rpm resolution are ties)")
     lines.append("the gains file holds " + ("the schedule and the single set" if decision.pays
                                             else "the single set only (one set is enough)"))

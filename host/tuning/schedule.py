@@ -23,10 +23,11 @@ import numpy as np
 from host.tuning import closedloop, discrete, engine, firefly, loopconfig, metrics
 
 MARGIN = 0.10  # the schedule pays if 10 % better on a figure somewhere ...
-TOLERANCE = 0.05  # ... and nowhere more than 5 % worse on any
-FIGURES = ("itae", "hill_iae_rpm_s", "duty_noise")  # the ride's: the step, the hill, the buzz
+TOLERANCE = 0.05  # ... and nowhere more than 5 % worse on either
+FIGURES = ("itae", "hill_iae_rpm_s")  # what a rider feels of the speed held: step and hill
 _RPM_LSB = 1.0 / 16.0  # the speed's resolution (rpm_q4)
 NOISE_FLOOR = 0.005  # duty std: half a percent of duty is no difference
+_INFEASIBLE = 1e3  # the single search's cost of a speed where a hard limit is missed
 
 
 @dataclass(frozen=True)
@@ -95,9 +96,10 @@ def single_search(problems: Sequence[engine.Problem], own: Sequence[np.ndarray],
                   settings: firefly.Settings | None = None, seed: int | None = 0,
                   progress: Callable[[int, int], None] | None = None) -> np.ndarray:
     """The one gain set (kp, ki, kd) best over every speed's ride problem (as each speed was
-    tuned: its reference, hard limits as penalties): the lowest sum over speeds of the cost
-    relative to that of the speed's ``own`` set, among the firefly's optimum over the union
-    of the speeds' default bounds and the ``own`` sets themselves."""
+    tuned: its reference and penalties): the lowest sum over speeds of the cost relative to
+    that of the speed's ``own`` set, plus `_INFEASIBLE` for each speed where it misses a hard
+    limit (a set that meets them everywhere, if one is found, beats any that does not), among
+    the firefly's optimum over the union of the speeds' default bounds and the ``own`` sets."""
     problems = list(problems)
     sets = np.vstack([np.atleast_2d(g) for g in own])
     if len(problems) != sets.shape[0] or not problems:
@@ -108,7 +110,11 @@ def single_search(problems: Sequence[engine.Problem], own: Sequence[np.ndarray],
         raise ValueError("a speed's own set has no finite ride cost")
 
     def cost(g: np.ndarray) -> np.ndarray:
-        return sum(engine.evaluate(p, g).cost / c for p, c in zip(problems, scale, strict=True))
+        total = np.zeros(np.atleast_2d(g).shape[0])
+        for p, c in zip(problems, scale, strict=True):
+            ev = engine.evaluate(p, g)
+            total += ev.cost / c + np.where(ev.feasible, 0.0, _INFEASIBLE)
+        return total
 
     bounds = [engine.default_bounds(p) for p in problems]
     union = firefly.Bounds.from_ranges(np.min([b.lower for b in bounds], axis=0),
@@ -206,10 +212,11 @@ def mean_plant(p: discrete.DiscretePlant, q: discrete.DiscretePlant) -> discrete
 def decide(rows: Sequence[Row], margin: float = MARGIN,
            tolerance: float = TOLERANCE) -> Decision:
     """The rule: the schedule pays when it meets every hard limit at every point, is at least
-    ``margin`` better than the single set on one of the ride's `FIGURES` (step ITAE, hill
-    IAE, duty noise) at some point, and nowhere more than ``tolerance`` worse on any
-    (differences under `Row.floor` are ties) -- or when the single set misses a hard limit
-    somewhere and the schedule does not.  Otherwise one set is enough."""
+    ``margin`` better than the single set on the step ITAE or the hill IAE (`FIGURES`) at some
+    point, and nowhere more than ``tolerance`` worse on either (differences under `Row.floor`
+    are ties) -- or when the single set misses a hard limit somewhere and the schedule does
+    not.  Otherwise one set is enough.  The duty noise is not compared: each point's ride
+    optimum already traded it against the step and the hill at its speed."""
     bad = [_at(r) for r in rows if not r.schedule.feasible]
     missed = [_at(r) for r in rows if not r.single.feasible]
     if bad and missed:
@@ -224,9 +231,9 @@ def decide(rows: Sequence[Row], margin: float = MARGIN,
                               + ", ".join(missed))
     best = min(((r.change(k), k, r) for r in rows for k in FIGURES), key=lambda t: t[0])
     worst = max(((r.change(k), k, r) for r in rows for k in FIGURES), key=lambda t: t[0])
-    gain = (f"{_NAMES[best[1]]} {-100 * best[0]:.0f} % lower at {_at(best[2])}"
+    gain = (f"{_NAMES[best[1]]} {_pct(-best[0])} % lower at {_at(best[2])}"
             if best[0] < 0 else "no figure better anywhere")
-    loss = (f"{_NAMES[worst[1]]} {100 * worst[0]:.0f} % higher at {_at(worst[2])}"
+    loss = (f"{_NAMES[worst[1]]} {_pct(worst[0])} % higher at {_at(worst[2])}"
             if worst[0] > 0 else "no figure worse anywhere")
     if best[0] > -margin:
         return Decision(False, f"one set is enough: the schedule's best is {gain}, under the "
@@ -237,7 +244,12 @@ def decide(rows: Sequence[Row], margin: float = MARGIN,
     return Decision(True, f"the schedule pays: {gain}, and {loss}")
 
 
-_NAMES = {"itae": "step ITAE", "hill_iae_rpm_s": "hill IAE", "duty_noise": "duty noise"}
+_NAMES = {"itae": "step ITAE", "hill_iae_rpm_s": "hill IAE"}
+
+
+def _pct(fraction: float) -> str:
+    pct = 100 * fraction
+    return f"{pct:.0f}" if pct >= 10 else f"{pct:.1f}"
 
 
 def _at(row: Row) -> str:

@@ -1,7 +1,7 @@
 """`host tune --schedule survey.json` on surveys of made-up models: a plant whose gain falls
-4x across the speeds needs the table (one set cannot keep Ms at every speed), the same plant at
-two nearby speeds does not; the gains file holds the table only when it pays; bad surveys
-are one `host:` line."""
+4x across the speeds needs the table (the one set that keeps Ms at the high-gain end is slow at
+the low-gain end), the same plant at two nearby speeds does not; the gains file holds the
+table only when it pays; bad surveys are one `host:` line."""
 
 from __future__ import annotations
 
@@ -62,8 +62,12 @@ def test_a_plant_whose_gain_falls_4x_needs_the_table(falling):
     # every speed and every midpoint compared; the single set is the file's set
     assert [row["rpm"] for row in decision["rows"]] == [100, 150, 200, 250, 300]
     assert [row["model"] for row in decision["rows"]][1] == "100|200"
-    assert all(row["schedule"]["feasible"] for row in decision["rows"])
-    assert not all(row["single"]["feasible"] for row in decision["rows"])
+    rows = decision["rows"]
+    assert all(row["schedule"]["feasible"] and row["single"]["feasible"] for row in rows)
+    # one set safe at 1600 rpm/duty is slow at 400: the table wins the fast end by far
+    fast = rows[-1]
+    assert fast["schedule"]["itae"] < 0.9 * fast["single"]["itae"], fast
+    assert fast["schedule"]["hill_iae_rpm_s"] < 0.9 * fast["single"]["hill_iae_rpm_s"], fast
     assert gains.method == "single" and "single" in gains.methods
     assert {"firefly@100rpm", "firefly@200rpm", "firefly@300rpm"} & set(gains.methods)
 

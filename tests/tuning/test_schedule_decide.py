@@ -25,12 +25,18 @@ def test_a_gain_under_the_margin_is_not_enough():
 
 
 def test_worse_beyond_the_tolerance_anywhere_means_one_set():
-    for worse in ({"itae": 0.06}, {"duty_noise": 0.03}, {"hill_iae_rpm_s": 1.2}):
+    for worse in ({"itae": 0.06}, {"hill_iae_rpm_s": 1.2}):
         d = decide([_row(hill_iae_rpm_s=0.5), _row(200.0, "200", **worse)])
         assert not d.pays and "loses more than 5 %" in d.reason and "200 rpm" in d.reason, (
             worse, d.reason)
     # within the tolerance it still pays
     assert decide([_row(hill_iae_rpm_s=0.5), _row(200.0, "200", itae=0.052)]).pays
+
+
+def test_the_duty_noise_is_reported_not_compared():
+    # each point's ride optimum already traded its noise against the step and the hill
+    assert decide([_row(hill_iae_rpm_s=0.5), _row(200.0, "200", duty_noise=0.04)]).pays
+    assert not decide([_row(duty_noise=0.001), _row(200.0, "200")]).pays
 
 
 def test_differences_within_the_speeds_resolution_are_ties():
