@@ -305,7 +305,7 @@ def test_bad_commands_are_refused_whole_through_the_pty(tmp_path):
     v3 = bytes([(3 << 5) | p.T_PING, 2])
     bad = [_wire(ping + bytes([crc >> 8, (crc & 0xFF) ^ 1])),  # bad CRC
            _wire(ping[:1]),  # too short
-           p.encode(0x1B, 3),  # unknown type
+           p.encode(0x1F, 3),  # unknown type (0x1C..0x1F are free)
            _wire(v3 + p.crc16(v3, 0, 2).to_bytes(2, "big")),  # protocol version 3
            p.encode(p.T_SET_GAINS, 4, (1000).to_bytes(4, "little") * 2
                     + kd_too_big.to_bytes(4, "little"))]
@@ -327,7 +327,7 @@ def test_bad_commands_are_refused_whole_through_the_pty(tmp_path):
     assert after["gains"] == before["gains"] and after["mode"] == before["mode"] == 0
     assert (p.T_PING, p.E_BAD_CRC, p.NO_FIELD) in naks
     assert (p.T_PING, p.E_WRONG_VERSION, p.NO_FIELD) in naks
-    assert (0x1B, p.E_UNKNOWN_TYPE, p.NO_FIELD) in naks
+    assert (0x1F, p.E_UNKNOWN_TYPE, p.NO_FIELD) in naks
     names = ("bad_crc", "bad_length", "unknown_type", "wrong_version", "out_of_range")
     grew = {k: after["counters"][k] - before["counters"][k] for k in names}
     assert grew == dict(zip(names, (1, 1, 1, 1, 1), strict=True))
