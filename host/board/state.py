@@ -57,10 +57,12 @@ def hall_text(hall: dict) -> str:
 
 def backup_doc(lnk: linkmod.Link) -> dict:
     """What `host backup` saves (`host.files.backupfile`): firmware, rate, gains and their
-    store, every setting, and when it was taken."""
+    store, the gain table if one runs, every setting, and when it was taken."""
     s = read_status(lnk)
     doc = {key: s[key] for key in ("firmware_version", "protocol_version", "rate_hz",
                                    "gains_from", "config", "port")}
     doc["gains"] = {k: s["gains"][k] for k in ("kp_q23", "ki_q23", "kd_q23")}
+    if s["schedule"] is not None:
+        doc["schedule"] = {k: s["schedule"][k] for k in ("by", "points")}
     doc["taken"] = time.strftime("%Y-%m-%dT%H:%M:%S%z")
     return doc

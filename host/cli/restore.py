@@ -20,12 +20,13 @@ from host.files import backupfile
               "control rate.")
 @click.option("--baud", default=115200, show_default=True, help="Line rate (ignored by USB CDC).")
 def command(port: str, backup_path: str, save: bool, force: bool, baud: int) -> None:
-    """Set the gains of BOARD.json (from `host backup`, or `host status --json`) on the board at
-    PORT and read them back; refused for another firmware version or control rate unless
-    --force. The limits and failsafe settings are compiled into the firmware: a restore
-    names those that differ from the backup's."""
+    """Set the gains (or the gain table by speed) of BOARD.json (from `host backup`, or `host
+    status --json`) on the board at PORT and read them back; refused for another firmware
+    version or control rate unless --force. The limits and failsafe settings are compiled
+    into the firmware: a restore names those that differ from the backup's."""
     doc = backupfile.read(backup_path)
     q23 = backupfile.gains_q23(doc)
+    points = backupfile.table(doc)
     with linkmod.Link(port, baud) as lnk:
         info = linkmod.hello(lnk)
         problems = []
@@ -43,11 +44,14 @@ def command(port: str, backup_path: str, save: bool, force: bool, baud: int) -> 
             now = motion.board_config(lnk)
             differ = [f"{k} {doc['config'][k]} -> {now[k]}" for k in now
                       if now[k] != doc["config"][k]]
-        push(lnk, q23, save)
+        push(lnk, q23, save, points)
     for problem in problems:
         click.echo(f"host: warning: restored despite: {problem}", err=True)
     if differ:
         click.echo(f"host: warning: the board's settings differ from the backup's (firmware "
                    f"Config, not restorable over the wire): {', '.join(differ)}", err=True)
-    click.echo(f"{port}: restored kp_q23 {q23[0]} ki_q23 {q23[1]} kd_q23 {q23[2]} from "
-               f"{backup_path}, verified" + (", saved" if save else ", not saved (--save to keep)"))
+    what = (f"kp_q23 {q23[0]} ki_q23 {q23[1]} kd_q23 {q23[2]}" if points is None else
+            f"a gain table of {len(points)} points at "
+            + ", ".join(f"{pt[0] / 16:g}" for pt in points) + " rpm")
+    click.echo(f"{port}: restored {what} from {backup_path}, verified"
+               + (", saved" if save else ", not saved (--save to keep)"))

@@ -3,11 +3,14 @@
     {"format": "ebike-tune board backup", "format_version": 1,
      "firmware_version": "0.1.0", "protocol_version": 1, "rate_hz": 200,
      "gains": {"kp_q23": ..., "ki_q23": ..., "kd_q23": ...}, "gains_from": "saved gains",
+     "schedule": null or {"by": "setpoint", "points": [{"rpm", "kp_q23", "ki_q23", "kd_q23"}]},
      "config": {<T_CONFIG's fields, in their units>}, "port": ..., "taken": ISO-8601 time}
 
 ``host status --json`` prints the same keys (without "format"), so its output restores too.
-Only the gains can be set over the wire; the limits and failsafe settings are the firmware's
-compiled-in Config, recorded so a restore can say when the board's differ.
+``schedule`` is the gain table by speed the board ran (gains.json's object; absent or null:
+one gain set, as in backups taken before tables), restored in place of the gains.
+Only the gains (or the table) can be set over the wire; the limits and failsafe settings are
+the firmware's compiled-in Config, recorded so a restore can say when the board's differ.
 """
 
 from __future__ import annotations
@@ -16,8 +19,10 @@ import json
 import os
 
 from firmware import protocol_host as p
+from firmware.config import Config
 from firmware.fixedpoint import GAIN_Q, KD_MAX, KI_MAX, KP_MAX
 from host.errors import HostError
+from host.files import gainsfile
 from host.files.atomic import atomic_write_text
 
 FORMAT = "ebike-tune board backup"
@@ -79,8 +84,19 @@ def validate(doc, path: str) -> None:
         for key, v in config.items():
             if not (isinstance(v, int) and not isinstance(v, bool) and 0 <= v < 1 << 32):
                 raise bad(f"config.{key} {v!r} is not a whole number")
+    if doc.get("schedule") is not None:
+        d_filter_hz = (config or {}).get("d_filter_hz", Config.d_filter_hz)
+        try:
+            gainsfile.validate_schedule(doc["schedule"], rate, d_filter_hz)
+        except HostError as exc:
+            raise bad(str(exc)) from exc
 
 
 def gains_q23(doc: dict) -> tuple[int, int, int]:
     g = doc["gains"]
     return g["kp_q23"], g["ki_q23"], g["kd_q23"]
+
+
+def table(doc: dict) -> tuple[tuple[int, int, int, int], ...] | None:
+    """The backup's gain table as the board takes it (None: it ran one gain set)."""
+    return gainsfile.schedule_points(doc.get("schedule"))

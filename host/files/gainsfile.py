@@ -152,10 +152,16 @@ def read(path: str | os.PathLike[str]) -> Gains:
 def table(gains: Gains) -> tuple[tuple[int, int, int, int], ...] | None:
     """The schedule's points as the board takes them, ``(rpm_q4, kp_q23, ki_q23, kd_q23)``
     (`firmware.schedule`), or None for a file without one."""
-    if gains.schedule is None:
+    return schedule_points(gains.schedule)
+
+
+def schedule_points(schedule: dict | None) -> tuple[tuple[int, int, int, int], ...] | None:
+    """A validated ``schedule`` object's points as the board takes them (None: no schedule);
+    gains.json's and a board backup's are the same object."""
+    if schedule is None:
         return None
     return tuple((rpm_to_q4(pt["rpm"]), pt["kp_q23"], pt["ki_q23"], pt["kd_q23"])
-                 for pt in gains.schedule["points"])
+                 for pt in schedule["points"])
 
 
 def _reject_constant(name: str):
@@ -190,10 +196,11 @@ def _validate(doc) -> None:
     for name, row in methods.items():
         _validate_method(name, row)
     if "schedule" in doc:
-        _validate_schedule(doc["schedule"], doc["rate_hz"], doc["d_filter_hz"])
+        validate_schedule(doc["schedule"], doc["rate_hz"], doc["d_filter_hz"])
 
 
-def _validate_schedule(sched, rate_hz: int, d_filter_hz: int) -> None:
+def validate_schedule(sched, rate_hz: int, d_filter_hz: int) -> None:
+    """HostError naming what is wrong with a ``schedule`` object (the firmware's checks)."""
     if not isinstance(sched, dict) or sched.get("by") not in SCHEDULE_BY:
         by = " or ".join(f'"{b}"' for b in SCHEDULE_BY)
         raise HostError(f'schedule must be an object with "by": {by}')

@@ -338,10 +338,35 @@ def test_a_table_is_pushed_verified_saved_and_replaced_by_another_method(tmp_pat
             st = read_status(lnk)
         assert [pt["kp_q23"] for pt in st["schedule"]["points"]] == [16_000, 20_000, 26_000]
         r = run("push", sim.port, path, "--method", "zn-pid")  # another method: one set
-        assert r.returncode == 0, r.stderr and "table" not in r.stdout
+        assert r.returncode == 0, r.stderr
+        assert "table" not in r.stdout
         with Link(sim.port) as lnk:
             st = read_status(lnk)
         assert st["schedule"] is None and st["gains"]["kp_q23"] == round(0.004 * 2**23)
+
+
+def test_a_backup_keeps_the_table_and_restore_puts_it_back_over_a_single_set(tmp_path):
+    from hil_sim.emulator import Emulator
+
+    path = _table_file(tmp_path)
+    backup = tmp_path / "board.json"
+    with Emulator(seed=2, speed=4.0) as sim:
+        assert run("push", sim.port, path).returncode == 0
+        r = run("backup", sim.port, "-o", str(backup))
+        assert r.returncode == 0, r.stderr
+        assert "a gain table of 3 points" in r.stdout
+        doc = json.loads(backup.read_text())
+        assert doc["schedule"] == {"by": "setpoint", "points": TABLE}
+        assert run("push", sim.port, path, "--method", "zn-pid").returncode == 0  # one set now
+        r = run("restore", sim.port, str(backup))
+        assert r.returncode == 0, r.stderr
+        assert "restored a gain table of 3 points at 150, 200, 250 rpm" in r.stdout
+        st = json.loads(run("status", sim.port, "--json").stdout)
+        assert [pt["kp_q23"] for pt in st["schedule"]["points"]] == [16_000, 20_000, 26_000]
+        bad = dict(doc, schedule={"by": "setpoint", "points": [TABLE[1], TABLE[0]]})
+        (tmp_path / "bad.json").write_text(json.dumps(bad))
+        one_line_error(run("restore", sim.port, str(tmp_path / "bad.json")),
+                       "board backup", "schedule point 1", "not above the point before")
 
 
 def test_a_reset_during_a_table_push_is_reported(tmp_path):
