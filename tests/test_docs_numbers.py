@@ -46,6 +46,14 @@ QUOTES = [
     ("MB): {} accepted", ("safety", "fuzz", "expected", "frames_ok"),
      "group"),
     ("accepted, {} bad CRC", ("safety", "fuzz", "expected", "bad_crc"), "group"),
+    ("bad CRC, {}\n  bad length", ("safety", "fuzz", "expected", "bad_length"),
+     "group"),
+    ("bad length, {} unknown type", ("safety", "fuzz", "expected", "unknown_type"), "group"),
+    ("unknown type, {} wrong version", ("safety", "fuzz", "expected", "wrong_version"), "group"),
+    ("MicroPython's decoder ({} s)", ("safety", "fuzz", "micropython_decoder", "wall_s"), "{:g}"),
+    (" s, {} ACKs", ("safety", "fuzz", "micropython_app", "counts", "acks"), "group"),
+    ("ACKs + {} NAKs", ("safety", "fuzz", "micropython_app", "counts", "naks"), "group"),
+    ("**10⁶ frames** ({} MB)", ("safety", "fuzz", "bytes"), "mb"),
     ("its\n  App ({} s,", ("safety", "fuzz", "micropython_app", "wall_s"), "{:g}"),
     ("the host's decoder ({} s)", ("safety", "fuzz", "host_decoder", "wall_s"), "{:g}"),
 ]
@@ -61,7 +69,8 @@ def _value(path: tuple[str, ...]):
 @pytest.mark.parametrize("quote, path, fmt", QUOTES, ids=[q[1][-1] for q in QUOTES])
 def test_docs_safety_quotes_the_bench(quote, path, fmt):
     value = _value(path)
-    text = quote.format(_group(value) if fmt == "group" else fmt.format(value))
+    text = quote.format(_group(value) if fmt == "group" else f"{value / 1e6:.1f}" if fmt == "mb"
+                        else fmt.format(value))
     assert text in SAFETY, f"docs/safety.md should say {text!r} (bench/results.json {path})"
 
 
