@@ -29,7 +29,7 @@ class Uncertainty:
 
     num_std: np.ndarray  #: of ``num``, highest power first
     den_std: np.ndarray  #: of ``den``, highest power first (0 for the leading 1)
-    dc_gain_std: float  #: rpm per unit duty
+    dc_gain_std: float | None  #: rpm per unit duty (None: a pole at 0, no finite DC gain)
     covariance: np.ndarray  #: of den[1:] followed by num
 
 
@@ -154,9 +154,13 @@ def _uncertainty(cov: np.ndarray, num: np.ndarray, den: np.ndarray) -> Uncertain
         return None
     n = len(den) - 1
     grad = np.zeros(len(cov))  # DC gain b0/a0: d/da0 = -b0/a0^2, d/db0 = 1/a0
-    grad[n - 1], grad[-1] = -num[-1] / den[-1] ** 2, 1.0 / den[-1]
+    with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
+        grad[n - 1], grad[-1] = -num[-1] / den[-1] ** 2, 1.0 / den[-1]
+        var = grad @ cov @ grad
+    # a pole at (or, in floating point, indistinguishable from) 0: no DC gain, no spread of one
+    dc_std = float(np.sqrt(max(var, 0.0))) if np.isfinite(var) else None
     return Uncertainty(num_std=std[n:], den_std=np.concatenate([[0.0], std[:n]]),
-                       dc_gain_std=float(np.sqrt(max(grad @ cov @ grad, 0.0))), covariance=cov)
+                       dc_gain_std=dc_std, covariance=cov)
 
 
 def simulate(est: Estimate, duty: np.ndarray) -> np.ndarray:

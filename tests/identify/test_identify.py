@@ -204,3 +204,17 @@ def test_an_unusable_trial_model_is_rejected_not_raised():
     assert output_error._trial(st, overflowing, 0.5, duty, rpm, {}) is None
     nan_data = np.where(np.arange(len(rpm)) == 7, np.nan, rpm)
     assert output_error._trial(st, np.zeros(4), 0.5, duty, nan_data, {}) is None
+
+
+def test_a_model_with_a_pole_at_zero_has_no_dc_gain_spread_and_no_nan():
+    import warnings
+
+    from host.identify.fit import _uncertainty
+
+    cov = np.diag([1e-6, 1e-4, 1e-2])  # den[1:] (a1, a0), then num (b0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a divide by zero was a RuntimeWarning, then a NaN
+        unc = _uncertainty(cov, np.array([5.0]), np.array([1.0, 2.0, 0.0]))
+    assert unc is not None and unc.dc_gain_std is None
+    finite = _uncertainty(cov, np.array([5.0]), np.array([1.0, 2.0, 4.0]))
+    assert finite is not None and finite.dc_gain_std is not None and finite.dc_gain_std > 0
