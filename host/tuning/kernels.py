@@ -296,15 +296,7 @@ def pid_step(coefs, pole, slew, lo, hi, sp_q12, prev_q4, d_q27, i_q27, setpoint_
     kp, ki_step, ki_shift, ki_round, kd_step, e_lim_p, e_lim_i, dy_lim = coefs
     rpm_q4 = RPM_MAX_Q4 if rpm_q4 > RPM_MAX_Q4 else -RPM_MAX_Q4 if (
         rpm_q4 < -RPM_MAX_Q4) else rpm_q4
-    setpoint_q4 = RPM_MAX_Q4 if setpoint_q4 > RPM_MAX_Q4 else -RPM_MAX_Q4 if (
-        setpoint_q4 < -RPM_MAX_Q4) else setpoint_q4
-    target = setpoint_q4 << SP_SHIFT
-    if slew > 0 and target - sp_q12 > slew:
-        sp_q12 += slew
-    elif slew > 0 and sp_q12 - target > slew:
-        sp_q12 -= slew
-    else:
-        sp_q12 = target
+    sp_q12 = slewed(sp_q12, setpoint_q4, slew)
     e = ((sp_q12 + _SP_ROUND) >> SP_SHIFT) - rpm_q4
     lim = e_lim_p
     p = kp * (lim if e > lim else -lim if e < -lim else e)
