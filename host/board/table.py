@@ -59,10 +59,9 @@ def entry_gains(points, rpm: float) -> tuple[int, int, int]:
     A setpoint step from a steady state to ``rpm`` runs these from its first control period
     (with the board's setpoint slew at 0, its default), so it is predicted as one set."""
     from firmware.fixedpoint_host import rpm_to_q4
-    from firmware.schedule import grid, index, steps
+    from host.tuning.schedule import entry_q23  # only for a prediction
 
-    rpm_q4 = tuple(pt[0] for pt in points)
-    return grid(points)[index(rpm_q4, steps(len(points)), rpm_to_q4(rpm))]
+    return entry_q23(points, rpm_to_q4(rpm))
 
 
 def meta(running: Running | None) -> str | None:

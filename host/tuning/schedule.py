@@ -143,13 +143,18 @@ def grid(points: Sequence[Point], config: loopconfig.LoopConfig):
     return q, loopconfig.swarm_gains(q[:, 0], q[:, 1], q[:, 2], config), sched
 
 
-def held(points: Sequence[Point], rpm_q4: int) -> np.ndarray:
-    """The gains (kp, ki, kd) the schedule runs at a steady setpoint ``rpm_q4``."""
+def entry_q23(board_points, rpm_q4: int) -> tuple[int, int, int]:
+    """The q23 gains the firmware's grid for ``board_points`` ((rpm_q4, kp_q23, ki_q23, kd_q23)
+    each) runs at a steady setpoint ``rpm_q4`` (`firmware.schedule`'s rule)."""
     from firmware import schedule as fw
 
-    t = table(points)
-    entry = fw.index(tuple(p[0] for p in t), fw.steps(len(t)), rpm_q4)
-    return np.array(fw.grid(t)[entry], float) / float(1 << 23)
+    entry = fw.index(tuple(p[0] for p in board_points), fw.steps(len(board_points)), rpm_q4)
+    return fw.grid(board_points)[entry]
+
+
+def held(points: Sequence[Point], rpm_q4: int) -> np.ndarray:
+    """The gains (kp, ki, kd) the schedule runs at a steady setpoint ``rpm_q4``."""
+    return np.array(entry_q23(table(points), rpm_q4), float) / float(1 << 23)
 
 
 def figures_single(problem: engine.Problem, gains: np.ndarray) -> Figures:
