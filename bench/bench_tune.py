@@ -8,10 +8,12 @@
   evaluations, time per search.  The settings were chosen on TUNING_PLANTS and TUNING_SEEDS,
   which are not reported here; `docs_table` is docs/tuning.md's table of them
   (``python -m bench.bench_tune docs`` writes it there from bench/results.json);
-* the ride's reliability (`ride_reliability`): on every plant of PLANTS, seeds 0-19,
-  `host tune MODEL.json`'s own search (`ride_problem`, `engine.search`): median, 90th
-  percentile and worst over the median, seeds more than 1 % above the best, evaluations, CPU
-  per search (``python -m bench.bench_tune ride`` prints the same on TUNING_PLANTS);
+* the ride's reliability (`ride_reliability`): on every plant of PLANTS, seeds 0-39,
+  `host tune MODEL.json`'s own search (`ride_problem`, `engine.search`) against scipy's
+  differential_evolution on the same ride cost with at most its evaluations (`_compare`, as
+  the paper's objective above): median, 90th percentile and worst over the median, time per
+  search, evaluations; `ride_docs_table` is docs/tuning.md's table of them
+  (``python -m bench.bench_tune ride`` prints the same on TUNING_PLANTS and TUNING_SEEDS);
 * timing (`_timing`): `host tune`'s own search (`ride_problem`, `engine.search`: the ride
   objective, as `host tune MODEL.json` runs it), the default search and one Table 1 run
   (50 fireflies x (50 + 1) generations = 2 550 evaluations) on the motor
@@ -247,30 +249,17 @@ def _p90(values) -> float:
     return float(np.percentile(values, 90))
 
 
-def _reliability(tag: str, problem: engine.Problem) -> dict:
-    """`host tune`'s search (``Settings()``) against scipy DE at the same evaluation budget,
-    and the paper's single run, over SEEDS_40: median, 90th percentile, evaluations, time per
-    search (wall and CPU)."""
-    bounds = engine.default_bounds(problem)
-    budget = firefly.Settings().evaluations
-    runs: dict[str, list[float]] = {"firefly": [], "firefly_table1": [], "scipy_de": []}
-    seconds: dict[str, list[float]] = {name: [] for name in runs}
-    cpu: dict[str, list[float]] = {name: [] for name in runs}
-    evaluations: dict[str, list[int]] = {name: [] for name in runs}
-
-    def de(seed):
-        return _de_best(problem, bounds, seed, budget), budget
-
-    def ours(settings):
-        def search(seed):
-            r = engine.tune_firefly(problem, settings=settings, seed=seed)
-            return r.cost, r.evaluations
-        return search
-
-    searches = {"firefly": ours(firefly.Settings()),
-                "firefly_table1": ours(firefly.Settings.table1()), "scipy_de": de}
+def _compare(tag: str, searches: dict, seeds) -> dict:
+    """Each of ``searches`` (name -> search(seed) -> (best cost, evaluations)) over ``seeds``,
+    timed (wall and CPU) one after the other seed by seed: median, 90th percentile and worst
+    of the best cost, evaluations, time per search; "firefly" against "scipy_de" (median and
+    90th percentile ratios, seeds no worse)."""
+    runs: dict[str, list[float]] = {name: [] for name in searches}
+    seconds: dict[str, list[float]] = {name: [] for name in searches}
+    cpu: dict[str, list[float]] = {name: [] for name in searches}
+    evaluations: dict[str, list[int]] = {name: [] for name in searches}
     wins = 0
-    for seed in SEEDS_40:
+    for seed in seeds:
         for name, search in searches.items():
             t0, c0 = time.perf_counter(), time.process_time()
             cost, used = search(seed)
@@ -279,13 +268,15 @@ def _reliability(tag: str, problem: engine.Problem) -> dict:
             runs[name].append(cost)
             evaluations[name].append(used)
         wins += runs["firefly"][-1] <= runs["scipy_de"][-1]
-    n = len(SEEDS_40)
+    n = len(runs["firefly"])
     out: dict = {}
     for name, costs in runs.items():
         median = statistics.median(costs)
         out[f"{tag}_{name}_median_cost_{n}_seeds"] = round(median, 7)
         out[f"{tag}_{name}_p90_cost_{n}_seeds"] = round(_p90(costs), 7)
         out[f"{tag}_{name}_p90_over_median_percent"] = round(100 * (_p90(costs) / median - 1), 3)
+        out[f"{tag}_{name}_worst_over_median_percent"] = round(100 * (max(costs) / median - 1),
+                                                               3)
         out[f"{tag}_{name}_search_median_s"] = round(statistics.median(seconds[name]), 4)
         out[f"{tag}_{name}_search_cpu_median_s"] = round(statistics.median(cpu[name]), 4)
         out[f"{tag}_{name}_evaluations_max"] = int(max(evaluations[name]))
@@ -298,33 +289,45 @@ def _reliability(tag: str, problem: engine.Problem) -> dict:
     return out
 
 
-RIDE_SEEDS = range(20)
-RIDE_OFF_PERCENT = 1.0  # "off": more than this above the best cost any seed found
+def _reliability(tag: str, problem: engine.Problem) -> dict:
+    """`host tune`'s search (``Settings()``) against scipy DE at the same evaluation budget,
+    and the paper's single run, over SEEDS_40 (`_compare`) on the paper's objective."""
+    bounds = engine.default_bounds(problem)
+    budget = firefly.Settings().evaluations
+
+    def de(seed):
+        return _de_best(problem, bounds, seed, budget), budget
+
+    def ours(settings):
+        def search(seed):
+            r = engine.tune_firefly(problem, settings=settings, seed=seed)
+            return r.cost, r.evaluations
+        return search
+
+    return _compare(tag, {"firefly": ours(firefly.Settings()),
+                          "firefly_table1": ours(firefly.Settings.table1()), "scipy_de": de},
+                    SEEDS_40)
 
 
-def ride_reliability(tag: str, plant: Plant, seeds=RIDE_SEEDS) -> dict:
+def ride_reliability(tag: str, plant: Plant, seeds=SEEDS_40) -> dict:
     """`host tune MODEL.json`'s search (`ride_problem`, `engine.search`: the ride objective,
-    bounds widened as it widens them) over ``seeds``: median, 90th percentile and worst cost
-    over the median, how many seeds end more than RIDE_OFF_PERCENT above the best any found,
-    evaluations and CPU per search."""
+    its starts, bounds widened as it widens them, every search's evaluations counted) against
+    scipy DE on the same cost over the default bounds with at most as many evaluations, over
+    ``seeds`` (`_compare`, keys ``<tag>_ride_...``), warm."""
     problem = ride_problem(plant)
+    bounds = engine.default_bounds(problem)
+    budget = engine.search_settings(problem).evaluations
     engine.search(problem, seed=0)  # warm: compiled kernels, the first call apart
-    costs, cpu, evaluations = [], [], []
-    for seed in seeds:
-        c0 = time.process_time()
+    per_generation = 17 * 3
+
+    def ours(seed):
         found = engine.search(problem, seed=seed)
-        cpu.append(time.process_time() - c0)
-        costs.append(found.result.cost)
-        evaluations.append(found.result.evaluations)
-    median, best = statistics.median(costs), min(costs)
-    off = sum(c > best * (1 + RIDE_OFF_PERCENT / 100) for c in costs)
-    return {f"{tag}_ride_median_cost_{len(costs)}_seeds": round(median, 6),
-            f"{tag}_ride_best_cost": round(best, 6),
-            f"{tag}_ride_p90_over_median_percent": round(100 * (_p90(costs) / median - 1), 3),
-            f"{tag}_ride_worst_over_median_percent": round(100 * (max(costs) / median - 1), 3),
-            f"{tag}_ride_seeds_off_best_by_1_percent": int(off),
-            f"{tag}_ride_evaluations_max": int(max(evaluations)),
-            f"{tag}_ride_search_cpu_median_s": round(statistics.median(cpu), 4)}
+        return found.result.cost, found.evaluations
+
+    def de(seed):
+        return _de_best(problem, bounds, seed, budget), budget // per_generation * per_generation
+
+    return _compare(f"{tag}_ride", {"firefly": ours, "scipy_de": de}, seeds)
 
 
 def _timing(problem: engine.Problem) -> dict:
@@ -434,6 +437,12 @@ def run() -> dict:
         out[f"{tag}_firefly_p90_over_median_percent"] <= 1.0 for tag in PLANTS)
     out["all_plants_firefly_median_no_worse_than_scipy_de"] = all(
         out[f"{tag}_firefly_median_over_scipy_de"] <= 1.0 for tag in PLANTS)
+    out["all_plants_ride_firefly_p90_within_1_percent_of_median"] = all(
+        out[f"{tag}_ride_firefly_p90_over_median_percent"] <= 1.0 for tag in PLANTS)
+    out["all_plants_ride_firefly_median_no_worse_than_scipy_de"] = all(
+        out[f"{tag}_ride_firefly_median_over_scipy_de"] <= 1.0 for tag in PLANTS)
+    out["all_plants_ride_search_cpu_median_within_goal"] = all(
+        out[f"{tag}_ride_firefly_search_cpu_median_s"] <= out["search_goal_s"] for tag in PLANTS)
     out["scipy_de_budget_evaluations"] = firefly.Settings().evaluations
     out["cost_units"] = "engine.Problem's default objective (x constraint penalties)"
     missing = {"niapy_fa", "mealpy_ffa"} - set(_others())
@@ -475,22 +484,58 @@ def docs_table(tune: dict) -> str:
     return "\n".join(rows)
 
 
+RIDE_BEGIN = "<!-- bench tune ride reliability: python -m bench.bench_tune docs -->"
+RIDE_END = "<!-- end bench tune ride reliability -->"
+
+
+def ride_docs_table(tune: dict) -> str:
+    """docs/tuning.md's table of the ride's reliability (`ride_reliability`) from
+    bench/results.json's ``tune`` section."""
+    n = len(SEEDS_40)
+    rows = ["| plant | firefly, median / 90th pct | p90 / worst over median | scipy DE, median / "
+            "90th pct | firefly / DE median | seeds firefly <= DE | evaluations: firefly / DE "
+            "| CPU s per search: firefly / DE |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for tag in PLANTS:
+        def key(name, what, tag=tag):
+            return tune[f"{tag}_ride_{name}_{what}"]
+
+        def cost(name):
+            return (f"{key(name, f'median_cost_{n}_seeds'):.7g} / "
+                    f"{key(name, f'p90_cost_{n}_seeds'):.7g}")
+        rows.append(
+            f"| {tag} | {cost('firefly')} | {key('firefly', 'p90_over_median_percent'):.3f} % "
+            f"/ {key('firefly', 'worst_over_median_percent'):.3f} % | {cost('scipy_de')} | "
+            f"{tune[f'{tag}_ride_firefly_median_over_scipy_de']:.5f} | "
+            f"{tune[f'{tag}_ride_firefly_no_worse_than_scipy_de_seeds_of_{n}']} / {n} | "
+            f"{key('firefly', 'evaluations_max')} / {key('scipy_de', 'evaluations_max')} | "
+            f"{key('firefly', 'search_cpu_median_s'):.3f} / "
+            f"{key('scipy_de', 'search_cpu_median_s'):.3f} |")
+    return "\n".join(rows)
+
+
+TABLES = ((DOCS_BEGIN, DOCS_END, docs_table), (RIDE_BEGIN, RIDE_END, ride_docs_table))
+
+
 def write_docs(results_path: pathlib.Path) -> None:
-    """Replace docs/tuning.md's reliability table with `docs_table` of ``results_path``."""
+    """Replace docs/tuning.md's tables (`TABLES`) with those of ``results_path``."""
     tune = json.loads(results_path.read_text())["tune"]
     text = DOCS.read_text()
-    head, rest = text.split(DOCS_BEGIN, 1)
-    _, tail = rest.split(DOCS_END, 1)
-    DOCS.write_text(f"{head}{DOCS_BEGIN}\n{docs_table(tune)}\n{DOCS_END}{tail}")
+    for begin, end, table in TABLES:
+        head, rest = text.split(begin, 1)
+        _, tail = rest.split(end, 1)
+        text = f"{head}{begin}\n{table(tune)}\n{end}{tail}"
+    DOCS.write_text(text)
 
 
 if __name__ == "__main__":
-    if sys.argv[1:] == ["ride"]:  # the ride's reliability on the plants settings are chosen on
+    if sys.argv[1:] == ["ride"]:  # the ride's reliability where its settings are chosen
         for tag, plant in TUNING_PLANTS.items():
-            print(json.dumps(ride_reliability(tag, plant)), flush=True)
+            print(json.dumps(ride_reliability(tag, plant, TUNING_SEEDS)), flush=True)
         raise SystemExit(0)
     if sys.argv[1:] != ["docs"]:
         raise SystemExit("usage: python -m bench.bench_tune docs|ride  (docs: docs/tuning.md's "
-                         "table from bench/results.json; ride: the ride's reliability on "
-                         "TUNING_PLANTS; `python -m bench tune` runs the benchmark)")
+                         "tables from bench/results.json; ride: the ride's reliability on "
+                         "TUNING_PLANTS and TUNING_SEEDS; `python -m bench tune` runs the "
+                         "benchmark)")
     write_docs(pathlib.Path(__file__).resolve().parent / "results.json")

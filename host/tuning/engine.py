@@ -14,6 +14,7 @@ explains the weights.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -391,11 +392,13 @@ def default_bounds(problem: Problem) -> firefly.Bounds:
 @dataclass(frozen=True)
 class Search:
     """A firefly search with the bounds it ended on: ``widened`` names each bound that the
-    optimum landed on and that was widened (x10) before searching again, e.g. "kp upper"."""
+    optimum landed on and that was widened (x10) before searching again, e.g. "kp upper";
+    ``evaluations`` counts every search's (``result.evaluations`` is the last one's)."""
 
     result: firefly.Result
     bounds: firefly.Bounds
     widened: tuple[str, ...]
+    evaluations: int
 
 
 _EDGE = 0.01  # "on a bound": within 1 % of the range (in the search's own, log, units)
@@ -404,11 +407,14 @@ _NAMES = ("kp", "ki", "kd")
 
 
 # The ride's search: six swarms of nine, each from the given starts (`ride_starts`) and six
-# random fireflies, then the default's DE step.  The ride's cost on some plants has a broad PI
-# plateau beside a narrow curved PID valley walled off by the Ms limit (docs/tuning.md, "The
-# ride's basins"); more, smaller swarms, each with the textbook sets, reach the valley from
-# every seed where three of seventeen often did not.
-RIDE_SETTINGS = firefly.Settings(starts=6, n_fireflies=9)
+# random fireflies, then DE in two islands of three swarms each, the second kept to PIDs
+# (`island_floors`).  The ride's cost on some plants has a broad PI plateau beside a narrow
+# curved PID valley walled off by the Ms limit (docs/tuning.md, "The ride's basins"): more,
+# smaller swarms, each with the textbook sets, reach the valley from most seeds, and an island
+# that the plateau cannot hold reaches it from the rest.
+RIDE_SETTINGS = firefly.Settings(starts=6, n_fireflies=9, polish_islands=2, polish_points=54,
+                                 polish_steps=36)
+PID_KD_FLOOR = 1e-3  # the PID island's kd floor, in units of Ku Pu (ZN's PID kd is Ku Pu / 8)
 
 
 def search_settings(problem: Problem) -> firefly.Settings:
@@ -421,19 +427,22 @@ def search(problem: Problem, bounds: firefly.Bounds | None = None,
            settings: firefly.Settings | None = None, seed: int | None = 0,
            progress: Callable[[int, int], None] | None = None,
            max_widen: int = 3) -> Search:
-    """`tune_firefly`, then again with a bound widened x10 wherever the optimum lands on one
-    (up to ``max_widen`` times; never past the firmware's range), so that the bounds do not
-    decide the answer.  Given ``bounds`` are the user's and are kept as they are; no
-    ``settings``: `search_settings`; the ride's search also starts from `ride_starts`."""
+    """`tune_firefly`, then, wherever the optimum lands on a bound, that bound widened x10 and
+    the search continued in the wider box (up to ``max_widen`` times; never past the
+    firmware's range), so that the bounds do not decide the answer.  Given ``bounds`` are the
+    user's and are kept as they are; no ``settings``: `search_settings`; the ride's search
+    also starts from `ride_starts`.  A continued search (`continued_settings`) starts from the
+    best gains so far and is kept only where it is not dearer; a search of the wider box from
+    scratch would cost as much again as the first."""
     b = default_bounds(problem) if bounds is None else bounds
     settings = search_settings(problem) if settings is None else settings
     widened: list[str] = []
     top = _GAIN_MAX * (1.0 - 1e-6)
     starts = ride_starts(problem)
-    for attempt in range(max_widen + 1):
-        result = tune_firefly(problem, b, settings, seed, progress, starts)
-        if bounds is not None or attempt == max_widen:
-            break
+    onward = continued_settings(settings)
+    result = tune_firefly(problem, b, settings, seed, progress, starts)
+    evaluations = result.evaluations
+    for _ in range(0 if bounds is not None else max_widen):
         unit = b.to_unit(result.gains[None, :])[0]
         lower, upper = b.lower.copy(), b.upper.copy()
         for i in range(lower.size):
@@ -446,7 +455,32 @@ def search(problem: Problem, bounds: firefly.Bounds | None = None,
         if np.array_equal(lower, b.lower) and np.array_equal(upper, b.upper):
             break
         b = firefly.Bounds.from_ranges(lower, upper)
-    return Search(result, b, tuple(widened))
+        if onward is None:
+            result = tune_firefly(problem, b, settings, seed, progress, starts)
+            evaluations += result.evaluations
+        else:
+            more = tune_firefly(problem, b, onward, seed, progress, result.gains[None, :])
+            evaluations += more.evaluations
+            result = more if more.cost <= result.cost else result
+    return Search(result, b, tuple(widened), evaluations)
+
+
+# a continued search: 20 CMA-ES steps of 25 samples (a fifth of a ride search's evaluations)
+_CONTINUED_STEPS, _CONTINUED_POINTS, _CONTINUED_STEP = 20, 25, 0.05
+
+
+def continued_settings(settings: firefly.Settings) -> firefly.Settings | None:
+    """How `search` continues in a widened box: a CMA-ES (`firefly.Settings`' "cmaes" polish)
+    from the best gains so far, ``_CONTINUED_STEPS`` steps of ``_CONTINUED_POINTS`` samples
+    from a deviation of ``_CONTINUED_STEP`` of the unit box: the optimum beyond the old bound
+    lies along the valley that led there.  None where ``settings`` have no DE step
+    (`firefly.Settings.table1`, ``reference``): those search the wider box again."""
+    if settings.reference or not settings.polish_steps or settings.polish_method != "de":
+        return None
+    return dataclasses.replace(settings, starts=1, n_fireflies=1, generations=0, polish_islands=1,
+                               polish_method="cmaes", polish_centres=1,
+                               polish_points=_CONTINUED_POINTS, polish_step=_CONTINUED_STEP,
+                               polish_steps=_CONTINUED_STEPS)
 
 
 def ride_starts(problem: Problem) -> np.ndarray | None:
@@ -471,4 +505,20 @@ def tune_firefly(problem: Problem, bounds: firefly.Bounds | None = None,
     b = default_bounds(problem) if bounds is None else bounds
     settings = firefly.Settings() if settings is None else settings
     return firefly.minimise(lambda g: evaluate(problem, g).cost, b, settings, seed, progress,
-                            starts)
+                            starts, island_floors(problem, b, settings))
+
+
+def island_floors(problem: Problem, bounds: firefly.Bounds,
+                  settings: firefly.Settings) -> np.ndarray | None:
+    """The islands' floors in ``bounds``' unit box (`firefly.minimise`): for the ride with two
+    islands or more, every island but the first keeps kd at ``PID_KD_FLOOR`` Ku Pu or above
+    (a PID: below it the derivative's gain at the ultimate frequency is under 1 % of Ku, the
+    PI plateau); None (no floors) otherwise."""
+    if problem.objective != "ride" or settings.polish_islands < 2:
+        return None
+    ult = zn.discrete_ultimate(problem.plant, problem.config.delay_samples)
+    floors = np.zeros((settings.polish_islands, 3))
+    if ult.finite:
+        kd = np.array([[bounds.lower[0], bounds.lower[1], PID_KD_FLOOR * ult.ku * ult.pu_s]])
+        floors[1:, 2] = min(float(bounds.to_unit(kd)[0, 2]), 0.5)
+    return floors

@@ -57,7 +57,9 @@ class Settings:
     damping), then the polish refines their final fireflies, ``polish_steps`` steps of
     ``polish_points`` evaluations each.  ``polish_method`` "de" (`_polish_de`): differential
     evolution from the ``polish_points`` best fireflies, mutation factor drawn uniformly from
-    ``polish_f`` each step, crossover probability ``polish_cr``.  "cmaes" (`_polish`): CMA-ES
+    ``polish_f`` each step, crossover probability ``polish_cr``, in ``polish_islands``
+    populations that never mix (island j: swarms j, j + islands, ...; `minimise`'s ``floors``
+    may narrow each one's box).  "cmaes" (`_polish`): CMA-ES
     from the best ``polish_centres`` swarms' best, initial standard deviation ``polish_step``
     of the unit box, stopping once every deviation is under ``polish_min_step``.
     `table1` is the paper's configuration, one swarm of 50 fireflies over 50 generations.
@@ -79,6 +81,7 @@ class Settings:
     polish_method: str = "de"
     polish_f: tuple[float, float] = (0.5, 1.0)
     polish_cr: float = 0.9
+    polish_islands: int = 1
     polish_centres: int = 1
     polish_step: float = 0.05
     polish_min_step: float = 1e-6
@@ -86,8 +89,11 @@ class Settings:
     def __post_init__(self):
         if self.polish_method not in ("de", "cmaes"):
             raise ValueError(f"polish_method {self.polish_method!r}: want 'de' or 'cmaes'")
+        if not 1 <= self.polish_islands <= self.swarms:
+            raise ValueError(f"polish_islands {self.polish_islands}: want 1..{self.swarms}")
         if (self.polish_method == "de" and self.polish_steps and not self.reference
-                and min(self.polish_points, self.starts * self.n_fireflies) < 3):
+                and min(self.polish_points // self.polish_islands,
+                        self.starts // self.polish_islands * self.n_fireflies) < 3):
             raise ValueError("differential evolution needs a population of 3 at least")
 
     @classmethod
@@ -106,8 +112,10 @@ class Settings:
         """The most evaluations the polish may take (CMA-ES stops early once converged)."""
         if self.reference or not self.polish_steps:
             return 0
-        if self.polish_method == "de":
-            return self.polish_steps * self.polish_points
+        if self.polish_method == "de":  # each island its polish_points // islands best
+            islands = self.polish_islands
+            return self.polish_steps * islands * min(
+                self.polish_points // islands, self.starts // islands * self.n_fireflies)
         return self.polish_steps * self.polish_points * min(self.polish_centres, self.starts)
 
     @property
@@ -175,7 +183,7 @@ class Result:
 def minimise(cost: Callable[[np.ndarray], np.ndarray], bounds: Bounds,
              settings: Settings | None = None, seed: int | None = 0,
              progress: Callable[[int, int], None] | None = None,
-             given: np.ndarray | None = None) -> Result:
+             given: np.ndarray | None = None, floors: np.ndarray | None = None) -> Result:
     """Minimise ``cost`` (gains of shape (N, d) -> costs (N,)) over ``bounds``.
 
     ``settings.starts`` swarms run side by side (one call of ``cost`` per generation for all
@@ -187,22 +195,34 @@ def minimise(cost: Callable[[np.ndarray], np.ndarray], bounds: Bounds,
     evaluation.  ``given`` gain sets (rows; clipped to the bounds; at most ``n_fireflies``) take
     the place of the first random fireflies of every swarm, so that each swarm searches from
     known sets (the textbook rules') as well as from random ones; the random streams are
-    drawn as without them.
+    drawn as without them.  ``floors`` (``polish_islands`` rows of d, in [0, 1); None: zeros)
+    narrow each island's box: swarm s, of island s % ``polish_islands``, and that island's DE
+    search ``[floor, 1]`` of each unit coordinate (the moves run in the island's own [0, 1]^d,
+    mapped onto it), so one island can be kept out of a region that would take every member.
     """
     settings = Settings() if settings is None else settings
     n, dims = settings.n_fireflies, bounds.lower.size
     starts = settings.swarms
     polish_steps = 0 if settings.reference else settings.polish_steps
     total = settings.progress_steps
+    islands = settings.polish_islands
+    floors = np.zeros((islands, dims)) if floors is None else np.asarray(floors, float)
+    if floors.shape != (islands, dims) or not np.all((floors >= 0) & (floors < 1)):
+        raise ValueError(f"floors: want {islands} rows of {dims} values in [0, 1)")
+    low = floors[np.arange(starts) % islands][:, None, :]  # each swarm's floor
+
+    def box(y):  # a swarm's own coordinates -> the unit box
+        return low + (1.0 - low) * y
+
     rngs = [np.random.default_rng(seed)] + [
         np.random.default_rng(child) for child in np.random.SeedSequence(seed).spawn(starts - 1)]
     x = np.stack([rng.random((n, dims)) for rng in rngs])  # Yang's uniform random start
     if given is not None and len(given):
         unit = bounds.to_unit(np.atleast_2d(given))[:n]
-        x[:, :len(unit)] = unit
-    costs = _evaluate(cost, bounds, x.reshape(-1, dims)).reshape(starts, n)
+        x[:, :len(unit)] = np.clip((unit[None] - low) / (1.0 - low), 0.0, 1.0)
+    costs = _evaluate(cost, bounds, box(x).reshape(-1, dims)).reshape(starts, n)
     evaluations = x.shape[0] * n
-    best_x, best_c = _best(x, costs)
+    best_x, best_c = _best(box(x), costs)
     history, last = [best_c], 0
     if progress:
         progress(1, total)
@@ -221,22 +241,22 @@ def minimise(cost: Callable[[np.ndarray], np.ndarray], bounds: Bounds,
                 _move(xk, costs[k], alpha, settings.beta0, settings.gamma,
                       2.0 * rng.random((n, dims)) - 1.0)
             x[k] = xk
-        costs = _evaluate(cost, bounds, x.reshape(-1, dims)).reshape(starts, n)
+        costs = _evaluate(cost, bounds, box(x).reshape(-1, dims)).reshape(starts, n)
         evaluations += starts * n
         for k, (brightest, brightest_cost) in enumerate(kept):
             if costs[k, 0] > brightest_cost:  # its walk failed: undo
                 x[k, 0], costs[k, 0] = brightest, brightest_cost
-        gen_x, gen_c = _best(x, costs)
+        gen_x, gen_c = _best(box(x), costs)
         if gen_c < best_c:
             best_x, best_c, last = gen_x, gen_c, gen
         history.append(best_c)
         if progress:
             progress(gen + 1, total)
     swarm_best = np.argmin(costs, axis=1)
-    centres = x[np.arange(starts), swarm_best].copy()
+    centres = box(x)[np.arange(starts), swarm_best].copy()
     swarm_costs = costs[np.arange(starts), swarm_best].copy()
     if polish_steps and settings.polish_method == "de":
-        px, pc, used = _polish_de(cost, bounds, x.reshape(-1, dims), costs.ravel(), settings,
+        px, pc, used = _polish_de(cost, bounds, x, costs, settings, floors,
                                   rngs[0], None if progress is None else lambda step: progress(
                                       settings.generations + 1 + step, total))
         evaluations += used
@@ -328,43 +348,59 @@ def _polish(cost, bounds: Bounds, centres: np.ndarray, centre_costs: np.ndarray,
 
 
 def _polish_de(cost, bounds: Bounds, x: np.ndarray, c: np.ndarray, settings: Settings,
-               rng: np.random.Generator, step_done) -> tuple:
+               floors: np.ndarray, rng: np.random.Generator, step_done) -> tuple:
     """Differential evolution (Storn and Price's best/1/bin, one call of ``cost`` a step) on
-    the ``polish_points`` best rows of ``x`` (points of [0, 1]^d, costs ``c``).
+    ``settings.polish_islands`` populations side by side: ``x`` (swarms, fireflies, d) points
+    of the swarms' own [0, 1]^d with costs ``c`` (swarms, fireflies); island j holds swarms
+    j, j + islands, ... and keeps its ``polish_points // islands`` best points, and maps its
+    coordinates onto ``[floors[j], 1]`` of the unit box.
 
-    Each member i's trial is the best member plus F times the difference of two other distinct
-    members, each coordinate taken from it with probability ``polish_cr`` (one at least) and
-    from member i otherwise; a coordinate outside [0, 1] is drawn anew uniformly (as scipy
-    does); the trial replaces member i if it is not dearer.  F is drawn from ``polish_f`` each
-    step (dither).  The population's own spread sets the step, and the one-to-one greedy choice
-    keeps any isolated low point it samples.  Returns the best point, its cost and the
-    evaluations used.
+    Each member i's trial is its island's best member plus F times the difference of two other
+    distinct members of the island, each coordinate taken from it with probability
+    ``polish_cr`` (one at least) and from member i otherwise; a coordinate outside [0, 1] is
+    drawn anew uniformly (as scipy does); the trial replaces member i if it is not dearer.  F
+    is drawn from ``polish_f`` each step (dither).  The population's own spread sets the step,
+    and the one-to-one greedy choice keeps any isolated low point it samples; islands that
+    never mix each converge in the basin their swarms found, so one swarm's basin cannot take
+    every member.  Returns the best point, its cost and the evaluations used.
     """
-    keep = np.argsort(c, kind="stable")[:settings.polish_points]
-    pop, pop_c = x[keep].copy(), c[keep].copy()
-    m, dims = pop.shape
+    k = settings.polish_islands
+    dims = x.shape[-1]
+    members = [np.concatenate(x[j::k]) for j in range(k)]
+    member_c = [np.concatenate(c[j::k]) for j in range(k)]
+    m = min(settings.polish_points // k, min(len(v) for v in member_c))
+    keep = [np.argsort(v, kind="stable")[:m] for v in member_c]
+    pop = np.stack([v[i] for v, i in zip(members, keep, strict=True)])
+    pop_c = np.stack([v[i] for v, i in zip(member_c, keep, strict=True)])
     lo_f, hi_f = settings.polish_f
     rows = np.arange(m)
+    islands = np.arange(k)[:, None]
+    low = floors[:, None, :]
+
+    def box(y):
+        return low + (1.0 - low) * y
+
     for step in range(1, settings.polish_steps + 1):
         f = lo_f + (hi_f - lo_f) * rng.random()
-        best = int(np.argmin(pop_c))
+        best = np.argmin(pop_c, axis=1)
         # two distinct members other than i: ranks of random keys with i's own pushed last
-        keys = rng.random((m, m))
-        keys[rows, rows] = 2.0
-        pick = np.argsort(keys, axis=1)[:, :2]
-        mutant = pop[best] + f * (pop[pick[:, 0]] - pop[pick[:, 1]])
-        cross = rng.random((m, dims)) < settings.polish_cr
-        cross[rows, rng.integers(0, dims, m)] = True
+        keys = rng.random((k, m, m))
+        keys[:, rows, rows] = 2.0
+        pick = np.argsort(keys, axis=2)[:, :, :2]
+        mutant = pop[np.arange(k), best][:, None, :] + f * (
+            pop[islands, pick[:, :, 0]] - pop[islands, pick[:, :, 1]])
+        cross = rng.random((k, m, dims)) < settings.polish_cr
+        cross[islands, rows[None, :], rng.integers(0, dims, (k, m))] = True
         trial = np.where(cross, mutant, pop)
         outside = (trial < 0.0) | (trial > 1.0)
-        trial = np.where(outside, rng.random((m, dims)), trial)
-        trial_c = _evaluate(cost, bounds, trial)
+        trial = np.where(outside, rng.random((k, m, dims)), trial)
+        trial_c = _evaluate(cost, bounds, box(trial).reshape(-1, dims)).reshape(k, m)
         better = trial_c <= pop_c
         pop[better], pop_c[better] = trial[better], trial_c[better]
         if step_done:
             step_done(step)
-    k = int(np.argmin(pop_c))
-    return pop[k].copy(), float(pop_c[k]), settings.polish_steps * m
+    i, j = np.unravel_index(int(np.argmin(pop_c)), pop_c.shape)
+    return box(pop)[i, j].copy(), float(pop_c[i, j]), settings.polish_steps * k * m
 
 
 def _evaluate(cost, bounds: Bounds, x: np.ndarray) -> np.ndarray:

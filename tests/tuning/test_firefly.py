@@ -129,8 +129,8 @@ def test_the_de_polish_is_best_1_bin_with_greedy_selection():
         seen.append(g.copy())
         return np.sum(g, axis=1)
 
-    best_x, best_c, used = firefly._polish_de(cost, b, x, c, settings,
-                                              np.random.default_rng(11), None)
+    best_x, best_c, used = firefly._polish_de(cost, b, x[None], c[None], settings,
+                                              np.zeros((1, 3)), np.random.default_rng(11), None)
     r = np.random.default_rng(11)
     pop = x[np.argsort(c, kind="stable")[:6]]
     f = 0.7 + 0.0 * r.random()
@@ -276,3 +276,30 @@ def test_the_chosen_gains_are_as_good_as_scipy_des_on_a_loop_that_is_not_the_tun
                                          plant.setpoint_rpm))
     assert all(o <= problem.constraints.max_overshoot_percent for _, o in ours), ours
     assert np.median([i for i, _ in ours]) <= np.median([i for i, _ in theirs]), (ours, theirs)
+
+
+def test_islands_search_their_own_boxes_and_never_mix():
+    """Two islands (swarms 0, 2 and 1, 3), the second's floor 0.6 on the last coordinate: every
+    point it evaluates keeps that coordinate at 0.6 or above, the first's roams [0, 1], and
+    each island's DE draws only on its own members, so the second never reaches the optimum
+    below its floor while the search as a whole does."""
+    b = firefly.Bounds.from_ranges([0, 0], [1, 1])
+    settings = firefly.Settings(starts=4, n_fireflies=6, generations=3, polish_islands=2,
+                                polish_points=24, polish_steps=20)
+    seen = []
+
+    def cost(g):
+        seen.append(g.copy())
+        return np.sum((g - 0.2) ** 2, axis=1)
+
+    found = firefly.minimise(cost, b, settings, seed=3, floors=[[0.0, 0.0], [0.0, 0.6]])
+    swarms = [g.reshape(4, 6, 2) for g in seen[:settings.generations + 1]]
+    assert all(np.all(s[1::2, :, 1] >= 0.6) for s in swarms)
+    assert any(np.any(s[0::2, :, 1] < 0.6) for s in swarms)
+    de = [g.reshape(2, 12, 2) for g in seen[settings.generations + 1:]]
+    assert len(de) == settings.polish_steps and all(np.all(d[1, :, 1] >= 0.6) for d in de)
+    assert found.cost < 1e-3 and found.evaluations == 4 * 6 * 4 + 20 * 24
+    with pytest.raises(ValueError):
+        firefly.minimise(cost, b, settings, floors=[[0.0, 1.0], [0.0, 0.0]])
+    with pytest.raises(ValueError):
+        firefly.Settings(starts=2, polish_islands=3)

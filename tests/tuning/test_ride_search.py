@@ -2,6 +2,7 @@
 best basin from every seed, on a plant the benchmark does not report."""
 
 import numpy as np
+import pytest
 
 from bench import bench_tune
 from host.tuning import choice, engine, firefly
@@ -44,9 +45,45 @@ def test_the_ride_starts_are_the_qualifying_textbook_sets_and_zn():
 def test_the_ride_search_lands_in_the_best_basin_from_every_seed():
     """dead2 (a settings plant, not reported by the benchmark): the ride's cost has a PI
     plateau near 0.295 and a narrow PID valley near 0.225 behind the Ms limit; three random
-    swarms of 17 without starts ended on the plateau from seeds 0, 1 and 5 of these."""
+    swarms of 17 without starts ended on the plateau from seeds 0, 1 and 5 of these, six
+    swarms with the starts and one DE population from seed 1009 (0.294), which the DE's PID
+    island (`engine.island_floors`) now keeps from the plateau."""
     problem = bench_tune.ride_problem(bench_tune.TUNING_PLANTS["dead2"])
-    found = [engine.search(problem, seed=s).result for s in range(6)]
+    found = [engine.search(problem, seed=s).result for s in [*range(6), 1009]]
     costs = np.array([r.cost for r in found])
     assert costs.max() <= 1.01 * costs.min(), costs
     assert all(r.gains[2] > 1e-4 for r in found), [r.gains for r in found]  # a PID, not a PI
+
+
+def test_a_widened_ride_search_continues_from_its_best_instead_of_searching_again():
+    """reson2 (a settings plant): the ride's optimum lies above kp's default upper bound (its
+    Ku: the derivative's lead lets kp pass it); the search widens kp's bound and continues from
+    its best (`engine.continued_settings`: a fifth of a search's evaluations), where it used to
+    search the wider box again from scratch (twice the evaluations and the time), and ends
+    within 0.5 % of such a second search."""
+    problem = bench_tune.ride_problem(bench_tune.TUNING_PLANTS["reson2"])
+    settings = engine.search_settings(problem)
+    for seed in (2000, 2001):
+        found = engine.search(problem, seed=seed)
+        assert found.widened == ("kp upper",)
+        assert found.result.gains[0] > engine.default_bounds(problem).upper[0]
+        assert found.evaluations <= 1.25 * settings.evaluations
+        again = engine.tune_firefly(problem, found.bounds, settings, seed, None,
+                                    engine.ride_starts(problem))
+        assert found.result.cost <= 1.005 * again.cost, (found.result.cost, again.cost)
+
+
+def test_the_bench_compares_the_ride_search_with_scipy_de_on_the_same_cost():
+    """`bench_tune.ride_reliability`: `host tune`'s ride search and scipy DE on the same ride
+    cost, DE with at most as many evaluations, both seed by seed."""
+    plant = bench_tune.TUNING_PLANTS["dead2"]
+    out = bench_tune.ride_reliability("dead2", plant, seeds=range(3000, 3002))
+    problem = bench_tune.ride_problem(plant)
+    de = [bench_tune._de_best(problem, engine.default_bounds(problem), s,
+                              engine.search_settings(problem).evaluations) for s in (3000, 3001)]
+    assert out["dead2_ride_scipy_de_median_cost_2_seeds"] == round(float(np.median(de)), 7)
+    assert (out["dead2_ride_scipy_de_evaluations_max"]
+            <= out["dead2_ride_firefly_evaluations_max"])
+    assert out["dead2_ride_firefly_median_over_scipy_de"] == pytest.approx(
+        out["dead2_ride_firefly_median_cost_2_seeds"]
+        / out["dead2_ride_scipy_de_median_cost_2_seeds"], rel=1e-5)
