@@ -1,6 +1,8 @@
 """`host tune`'s default (ride) search: it starts from the textbook sets and finds the ride's
 best basin from every seed, on a plant the benchmark does not report."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -87,3 +89,20 @@ def test_the_bench_compares_the_ride_search_with_scipy_de_on_the_same_cost():
     assert out["dead2_ride_firefly_median_over_scipy_de"] == pytest.approx(
         out["dead2_ride_firefly_median_cost_2_seeds"]
         / out["dead2_ride_scipy_de_median_cost_2_seeds"], rel=1e-5)
+
+
+def test_host_tune_json_is_the_same_for_a_seed_through_a_widened_search(monkeypatch, tmp_path,
+                                                                         capsys):
+    """`host tune MODEL --json` on reson2 (whose search widens kp's bound and continues): the
+    same document for the same seed, and the widening recorded in it."""
+    from host.cli import main
+    from host.cli import tune as cmd_tune
+
+    monkeypatch.setattr(cmd_tune, "load_model",
+                        lambda path: bench_tune.ride_model(bench_tune.TUNING_PLANTS["reson2"]))
+    docs = []
+    for _ in range(2):
+        assert main(["tune", str(tmp_path / "model.json"), "--seed", "7", "--json"]) == 0
+        docs.append(capsys.readouterr().out)
+    assert docs[0] == docs[1]
+    assert "kp upper" in json.loads(docs[0])["objective"]["widened_bounds"]
