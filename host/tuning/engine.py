@@ -392,7 +392,7 @@ def default_bounds(problem: Problem) -> firefly.Bounds:
 @dataclass(frozen=True)
 class Search:
     """A firefly search with the bounds it ended on: ``widened`` names each bound that the
-    optimum landed on and that was widened (x10) before searching again, e.g. "kp upper";
+    optimum landed on and that was widened (x10) before the search went on, e.g. "kp upper";
     ``evaluations`` counts every search's (``result.evaluations`` is the last one's)."""
 
     result: firefly.Result
@@ -513,7 +513,8 @@ def island_floors(problem: Problem, bounds: firefly.Bounds,
     """The islands' floors in ``bounds``' unit box (`firefly.minimise`): for the ride with two
     islands or more, every island but the first keeps kd at ``PID_KD_FLOOR`` Ku Pu or above
     (a PID: below it the derivative's gain at the ultimate frequency is under 1 % of Ku, the
-    PI plateau); None (no floors) otherwise."""
+    PI plateau), and at most half its unit range, so that a narrow ``--bounds`` kd range still
+    leaves that island a box; None (no floors) otherwise."""
     if problem.objective != "ride" or settings.polish_islands < 2:
         return None
     ult = zn.discrete_ultimate(problem.plant, problem.config.delay_samples)

@@ -32,8 +32,11 @@ One swarm lands in a poor basin from some seeds, and the cost's lowest points ar
 averages over.  So the default search (`Settings()`) runs three small swarms side by side from
 independent seeds and then differential evolution from their fireflies (`_polish_de`), whose
 greedy one-to-one choice keeps any low point it samples; a covariance-matrix-adaptation
-evolution strategy (`_polish`) is the other polish.  `Settings.table1` is the paper's single
-run.  docs/tuning.md has the measurements behind each choice.
+evolution strategy (`_polish`) is the other polish.  ``polish_islands`` splits the DE into
+populations that never mix, each in its own box if ``floors`` narrow it (the ride's search
+keeps one island to PIDs, so that a broad PI plateau cannot take every member).
+`Settings.table1` is the paper's single run.  docs/tuning.md has the measurements behind each
+choice.
 """
 
 from __future__ import annotations
