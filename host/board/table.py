@@ -64,6 +64,19 @@ def entry_gains(points, rpm: float) -> tuple[int, int, int]:
     return entry_q23(points, rpm_to_q4(rpm))
 
 
+def entries(points) -> list[tuple[float, tuple[int, int, int]]]:
+    """Every grid entry the board makes of ``points`` (firmware/schedule.py), as (the
+    setpoint in rpm at which `firmware.schedule.index` picks exactly it, its q23 gains): the
+    table's points and the entries interpolated between them, each run at its own speed."""
+    from firmware.schedule import grid, steps
+
+    k = steps(len(points))
+    pairs = zip(points, points[1:], strict=False)
+    speeds = [(a[0] + m * (b[0] - a[0]) / k) / 16 for a, b in pairs for m in range(k)]
+    speeds.append(points[-1][0] / 16)
+    return list(zip(speeds, grid(points), strict=True))
+
+
 def meta(running: Running | None) -> str | None:
     """A run log's ``gain_table`` metadata: ``rpm_q4:kp_q23:ki_q23:kd_q23`` per point, space
     separated (None: one gain set runs)."""

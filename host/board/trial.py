@@ -69,6 +69,50 @@ def predict(model: plant.Model, gains: gainsfile.Gains, q23: tuple[int, int, int
     return margins, ev.metrics.row(0)
 
 
+def entry_margins(model: plant.Model, gains: gainsfile.Gains, points) -> list[tuple[float, dict]]:
+    """The margins on ``model`` of every grid entry of the table ``points``, in the loop
+    ``gains`` was tuned for: (the entry's speed in rpm, its margins), entry by entry
+    (`host.board.table.entries`).  One model for every speed: the margins of a linear loop do
+    not depend on the operating point, so this is exact only as far as ``model`` describes
+    the plant at each entry's speed.  ValueError for a model the loop cannot run."""
+    import numpy as np
+
+    from host.tuning import discrete, loopconfig
+
+    config = loopconfig.from_gains(gains)
+    rows = tablemod.entries(points)
+    q = np.array([q23 for _, q23 in rows], dtype=np.int64)
+    sg = loopconfig.swarm_gains(q[:, 0], q[:, 1], q[:, 2], config)
+    dplant = discrete.with_input_delay(discrete.discretise(model.num, model.den, config.rate_hz),
+                                       int(round(model.dead_time_s * config.rate_hz)))
+    mg = discrete.margins(dplant, sg.controller_tf(), config.delay_samples)
+    return [(rpm, {"gain_margin_db": float(mg.gain_margin_db[i]),
+                   "phase_margin_deg": float(mg.phase_margin_deg[i])})
+            for i, (rpm, _) in enumerate(rows)]
+
+
+def table_problems(entries: list[tuple[float, dict]], model_name: str) -> list[str]:
+    """`host.tuning.limits.margin_problems` of each table entry (`entry_margins`) that misses
+    a margin, naming the entry's speed and the one model they were all checked on ([] if
+    every entry meets them)."""
+    from host.tuning.limits import margin_problems
+
+    out = [f"table entry at {rpm:.4g} rpm: " + ", ".join(problems)
+           for rpm, problems in ((rpm, margin_problems(m)) for rpm, m in entries) if problems]
+    if out:
+        out[-1] += f" (every entry checked on {model_name}, one model for all speeds)"
+    return out
+
+
+def least_margins(entries: list[tuple[float, dict]]) -> str:
+    """One line: the smallest gain and phase margin over the table's entries, and where."""
+    gm = min(entries, key=lambda e: e[1]["gain_margin_db"])
+    pm = min(entries, key=lambda e: e[1]["phase_margin_deg"])
+    return (f"least gain margin {gm[1]['gain_margin_db']:.2f} dB at {gm[0]:.4g} rpm, least "
+            f"phase margin {pm[1]['phase_margin_deg']:.2f} deg at {pm[0]:.4g} rpm, over "
+            f"{len(entries)} entries")
+
+
 def verdict(measured: dict, predicted: dict) -> str | None:
     """None if the measured step is within `TOLERANCE` of the prediction, else why not."""
     t = TOLERANCE

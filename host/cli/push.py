@@ -7,8 +7,11 @@ The file's q23 integers are what is sent (they are what the tuner simulated); an
 ``methods`` is quantised with the firmware's own rounding (`firmware.fixedpoint.gain_to_q23`).
 Refused unless ``--force``: margins below the tuner's limits (`host.tuning.engine.Constraints`), a
 closed loop the tuner found unstable (a margin <= 0 or -inf), a margin not recorded (null), or a
-board whose control rate is not the one the gains were tuned for.  A board reset anywhere in
-the sequence is an error that says what the board runs and whether the gains are saved (`push`).
+board whose control rate is not the one the gains were tuned for.  With ``--model`` and a table,
+every entry of the table's grid (`host.board.table.entries`: each runs at its own speed) must
+meet the margins too, all on that one model (gains.json keeps no model per speed).  A board
+reset anywhere in the sequence is an error that says what the board runs and whether the gains
+are saved (`push`).
 """
 
 from __future__ import annotations
@@ -156,7 +159,8 @@ def _reset_message(lnk: linkmod.Link, watch: ResetWatch, q23: tuple, points,
 @click.option("--force", is_flag=True, help="Push gains that fail the safety checks.")
 @click.option("--model", "model_path", default=None, metavar="MODEL.json",
               help="Check the margins of the gains pushed on this model (the one they were "
-                   "tuned on) instead of the margins the file recorded.")
+                   "tuned on) instead of the margins the file recorded; a table's every entry "
+                   "is checked on it.")
 @click.option("--baud", default=115200, show_default=True, help="Line rate (ignored by USB CDC).")
 def command(port: str, gains_path: str, method: str | None, save: bool, force: bool,
             model_path: str | None, baud: int) -> None:
@@ -190,6 +194,13 @@ def command(port: str, gains_path: str, method: str | None, save: bool, force: b
                              "them)"], force, what)
         where = "as the tuner recorded them"
     _refuse_or_warn(margin_problems(row), force, what)
+    entries = None
+    if points is not None and model_path is not None:  # each entry runs at its own speed
+        from host.board.trial import table_problems
+        from host.cli.trial import table_margins
+
+        entries = table_margins(model_path, gains, points)
+        _refuse_or_warn(table_problems(entries, model_path), force, f"the table of {what}")
     with linkmod.Link(port, baud) as lnk:
         info = linkmod.hello(lnk)
         if info.rate_hz != gains.rate_hz:
@@ -204,6 +215,10 @@ def command(port: str, gains_path: str, method: str | None, save: bool, force: b
             click.echo(f"  at {pt[0] / 16:g} rpm: " + "  ".join(
                 f"{k} {q23_to_gain(v):.9g}" for k, v in zip(("kp", "ki", "kd"), pt[1:],
                                                              strict=True)))
+        if entries is not None:
+            from host.board.trial import least_margins
+
+            click.echo(f"  table on {model_path}: {least_margins(entries)}")
         click.echo("  the single set below stays in the file for firmware without tables:")
     for key, value in zip(("kp", "ki", "kd"), q23, strict=True):
         click.echo(f"  {key} = {q23_to_gain(value):.9g}  ({key}_q23 {value})")

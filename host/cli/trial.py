@@ -5,11 +5,12 @@ to the gains it ran before unless the host says KEEP in time, so a dead laptop o
 cable cannot leave untried gains on the wheel.  A file with a gain table by speed
 (gains.json's ``schedule``) tries the table for its chosen method: the step is predicted with
 the gains the table runs at the step's setpoint, and a revert restores whatever ran before,
-a set or a table, whole.  In the window the host steps the setpoint from
-the held speed R0 by ``--step-rpm``, compares the measured step with what the tuner predicts for
-these gains on MODEL.json (`host.tuning.engine.evaluate`, the board's own fixed-point loop), and
-keeps the gains only within `TOLERANCE`.  Exit 0: kept; 3: reverted (one line says why); 1: an
-error.
+a set or a table, whole; with MODEL.json every entry of the table's grid (each runs at its
+own speed) must meet the margins on that one model, as the step's gains must.  In the window
+the host steps the setpoint from the held speed R0 by ``--step-rpm``, compares the measured
+step with what the tuner predicts for these gains on MODEL.json (`host.tuning.engine.evaluate`,
+the board's own fixed-point loop), and keeps the gains only within `TOLERANCE`.  Exit 0: kept;
+3: reverted (one line says why); 1: an error.
 """
 
 from __future__ import annotations
@@ -65,6 +66,7 @@ def command(port, gains_path, model_path, method, from_rpm, step_rpm, seconds, s
     points = gainsfile.table(gains) if name == gains.method else None
     if not (math.isfinite(step_rpm) and step_rpm != 0):
         raise HostError(f"--step-rpm {step_rpm:g} must be a non-zero speed change")
+    entries = _table_checks(model_path, gains_path, gains, points, force)
     with linkmod.Link(port, baud) as lnk:
         info = linkmod.hello(lnk)
         if info.rate_hz != gains.rate_hz and not force:
@@ -94,7 +96,8 @@ def command(port, gains_path, model_path, method, from_rpm, step_rpm, seconds, s
             trial.save(lnk, info, q23 if points is None else points[0][1:])
     result.update(method=name, gains_q23=list(q23), margins=margins, saved=bool(
         result["kept"] and save), tolerance=trial.TOLERANCE,
-        table=None if points is None else [list(pt) for pt in points])
+        table=None if points is None else [list(pt) for pt in points],
+        table_margins=None if entries is None else [{"rpm": rpm, **m} for rpm, m in entries])
     if as_json:
         click.echo(json.dumps(result))
     else:
@@ -119,6 +122,33 @@ def _checks(model_path, gains, q23, r0, r1, seconds, force):
         raise HostError(f"refusing to try {_gains_text(gains)}: " + "; ".join(problems)
                         + f" on {model_path} (--force tries them under the board's supervisor)")
     return predicted, margins
+
+
+def _table_checks(model_path, gains_path, gains, points, force):
+    """Every entry of the table (each runs at its own speed) on the model: refused, or with
+    --force a warning, if one misses a margin; the entries' margins (None: no table or no
+    model)."""
+    if points is None or model_path is None:
+        return None
+    entries = table_margins(model_path, gains, points)
+    problems = trial.table_problems(entries, model_path)
+    if problems and not force:
+        raise HostError(f"refusing to try the table of {gains_path}: " + "; ".join(problems)
+                        + " (--force tries it under the board's supervisor)")
+    if problems:
+        click.echo("host: warning: trying the table despite: " + "; ".join(problems), err=True)
+    return entries
+
+
+def table_margins(model_path: str, gains: gainsfile.Gains, points) -> list[tuple[float, dict]]:
+    """`host.board.trial.entry_margins` on the model in ``model_path`` (push --model, trial
+    --model): every entry of the table, checked on that one model."""
+    from host.cli.tune_methods import load_model  # numpy: only with a model
+
+    try:
+        return trial.entry_margins(load_model(model_path), gains, points)
+    except ValueError as exc:
+        raise HostError(f"cannot check the table's margins on {model_path}: {exc}") from exc
 
 
 def _gains_text(gains: gainsfile.Gains) -> str:

@@ -382,3 +382,49 @@ def test_a_reset_during_a_table_push_is_reported(tmp_path):
     # the retry of point 1 reached a new boot, which had no table begun and refused the point
     one_line_error(r, "reset during the push", "boot frame came before the reply to table",
                    "runs other gains", "the pushed table is not saved", "push again")
+
+
+# ---- a table with --model: every entry of its grid is checked, each runs at its own speed ----
+
+FIREFLY = (244409, 114790, 41133)  # the paper demo's set: margins 22.6 dB / 56.6 deg
+
+
+def _scaled_table_file(tmp_path, kp_scale: tuple[float, float, float], name: str) -> str:
+    """A gains file whose single set is the paper demo's and whose table has it at 150, 200
+    and 250 rpm, each point's kp scaled by ``kp_scale``."""
+    import dataclasses
+
+    points = [{"rpm": r, "kp_q23": round(FIREFLY[0] * s), "ki_q23": FIREFLY[1],
+               "kd_q23": FIREFLY[2]} for r, s in zip((150.0, 200.0, 250.0), kp_scale,
+                                                    strict=True)]
+    return _file(tmp_path, dataclasses.replace(gains(*FIREFLY),
+                                               schedule={"by": "setpoint", "points": points}),
+                 name)
+
+
+def test_push_with_the_model_checks_every_table_entry_not_only_the_single_set(tmp_path):
+    """The single set passes on the model, the table's last point (kp x 6) does not, nor the
+    entries interpolated towards it (228.6 .. 242.9 rpm): refused before the board hears of
+    it, naming each entry's speed and the one model; --force pushes it with that warning."""
+    from hil_sim.emulator import Emulator
+
+    model = _paper_model(tmp_path / "model.json")
+    wild = _scaled_table_file(tmp_path, (1.0, 1.0, 6.0), "wild.json")
+    with Peer(rate_hz=200) as peer:
+        r = run("push", peer.path, wild, "--model", model)
+        assert peer.gains != FIREFLY  # nothing sent
+    one_line_error(r, "refusing the table of", "table entry at 228.6 rpm: phase margin 28.4 deg",
+                   "table entry at 242.9 rpm", "table entry at 250 rpm: phase margin 20.0 deg",
+                   f"every entry checked on {model}, one model for all speeds", "--force")
+    assert "at 221.4 rpm" not in r.stderr and "at 200 rpm" not in r.stderr
+    good = _scaled_table_file(tmp_path, (0.8, 1.0, 1.15), "good.json")
+    with Emulator(seed=2, speed=4.0) as sim:
+        r = run("push", sim.port, good, "--model", model)
+        assert r.returncode == 0, r.stderr
+        assert f"table on {model}: least gain margin" in r.stdout and "over 15 entries" in r.stdout
+        r = run("push", sim.port, wild, "--model", model, "--force")
+        assert r.returncode == 0, r.stderr
+        assert r.stderr.startswith("host: warning: pushing the table of ")
+        assert "table entry at 250 rpm" in r.stderr
+        st = json.loads(run("status", sim.port, "--json").stdout)
+    assert [pt["kp_q23"] for pt in st["schedule"]["points"]][-1] == round(FIREFLY[0] * 6)

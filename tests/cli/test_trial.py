@@ -64,3 +64,24 @@ def test_good_gains_are_kept(port, files):
 
 def test_a_trial_needs_the_model(port, files):
     one_line_error(host("trial", port, str(files / "good.json")), "--model MODEL.json")
+
+
+def test_a_table_trial_checks_every_entry_on_the_model_before_the_board_hears(tmp_path):
+    """The step's gains (the entry at 210 rpm) pass on the model; the table's entries from
+    228.6 rpm up (its last point's kp x 6) do not: refused before the port is opened (a port
+    that does not exist: nothing reaches a board), naming each entry's speed."""
+    import dataclasses
+
+    from hosttools import run
+
+    modelfile.write_model(tmp_path / "model.json", paper_model())
+    points = [{"rpm": r, "kp_q23": round(KP_Q23 * s), "ki_q23": KI_Q23, "kd_q23": KD_Q23}
+              for r, s in ((150.0, 1.0), (200.0, 1.0), (250.0, 6.0))]
+    gainsfile.write(tmp_path / "table.json", dataclasses.replace(
+        gains(KP_Q23, KI_Q23, KD_Q23), schedule={"by": "setpoint", "points": points}))
+    r = run("trial", "/dev/no-such-board", str(tmp_path / "table.json"), "--model",
+            str(tmp_path / "model.json"), "--from-rpm", "200")
+    one_line_error(r, "refusing to try the table of", "table entry at 228.6 rpm",
+                   "table entry at 250 rpm: phase margin 20.0 deg", "one model for all speeds",
+                   "--force")
+    assert "at 221.4 rpm" not in r.stderr
