@@ -158,8 +158,9 @@ class App:
         return 1 if self.mode == _MODE_EXCITE or self.mode == _MODE_RELAY else 0
 
     def speed_held(self):
-        """1 while the loop holds a nonzero setpoint: an operating point for a trial or relay."""
-        return 1 if self.mode == _MODE_SPEED and self.target_q4 > 0 else 0
+        """1 while the loop holds the host's nonzero setpoint (not the comm timeout's ramp: a
+        trial or hill there would run for no host): an operating point for a trial or hill."""
+        return 1 if self.mode == _MODE_SPEED and self._holding else 0
 
     def stream(self, mode, n):
         """Stream telemetry (protocol.STREAM_*) every `n` control steps."""
@@ -401,7 +402,7 @@ class App:
         if self.trial.running():
             return p.E_BUSY  # one thing at a time: the trial's verdict first
         if ftype == p.T_TRIAL:
-            if mode != _MODE_SPEED or self.target_q4 <= 0:
+            if not self.speed_held():
                 return p.E_OUT_OF_RANGE  # no speed held to try the gains at
             self.pid.stage(v[0])
             self.trial.start(v[1], v[2], v[3], v[4], self.faults(), self.duty_q27)

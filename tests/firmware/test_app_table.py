@@ -18,6 +18,7 @@ from firmware.protocol_host import (
     MODE_EXCITE,
     MODE_SPEED,
     R_HOST,
+    R_SILENCE,
     TRIAL_KEPT,
     TRIAL_REVERTED,
     TRIAL_RUNNING,
@@ -36,8 +37,9 @@ _OTHER = ((120 * RPM_ONE, gain_to_q23(0.001), gain_to_q23(0.006), 0),
           (180 * RPM_ONE, gain_to_q23(0.0025), gain_to_q23(0.011), 0))
 
 
-def _rig(tag, root=None, d_filter_hz=20):
-    cfg = Config(comm_timeout_ms=60_000, default_gains_q23=_GAINS, d_filter_hz=d_filter_hz)
+def _rig(tag, root=None, d_filter_hz=20, comm_timeout_ms=60_000):
+    cfg = Config(comm_timeout_ms=comm_timeout_ms, default_gains_q23=_GAINS,
+                 d_filter_hz=d_filter_hz)
     return Rig(lambda board: App(board, cfg), root or tmpdir(tag), motor_gain_rpm=400)
 
 
@@ -172,6 +174,39 @@ def test_a_table_trial_runs_it_and_a_revert_restores_the_table_before_whole():
         rig.step(2)
         assert _running(rig)[0] == _TABLE
         assert rig.ok(p.T_GET_GAINS) == grid(_TABLE)[_entry(_TABLE, 150)]
+    finally:
+        _done(rig)
+
+
+def test_a_table_trial_reverts_on_silence_and_no_trial_starts_on_the_comm_timeouts_ramp():
+    """The host goes silent in a table trial: the step that sees the silence restores the
+    table before whole, then the held speed ramps down; the dead host's table and trial frames
+    arriving late, on that ramp, start nothing (no host holds the speed), nor a hill."""
+    rig = _rig("tabsilent", comm_timeout_ms=200)  # 40 control steps
+    try:
+        _load(rig, _OTHER)
+        rig.ok(p.T_SET_SETPOINT, (150 * RPM_ONE,))
+        for _ in range(10):
+            rig.step(30)
+            rig.ok(p.T_PING)  # the host alive
+        before = rig.app.pid.source()
+        _load(rig, _TABLE, run=0)
+        rig.ok(p.T_TRIAL, _GAINS + (60_000, 3 * RPM_ONE, 60 * RPM_ONE, 1))
+        rig.step(30)  # silent, not yet for the comm timeout
+        assert rig.app.trial.running() and rig.app.pid.source().points == _TABLE
+        rig.step(15)
+        st = dict(zip(p.REPLY[p.T_STATUS][1], rig.ok(p.T_STATUS)))
+        assert (st["trial"], st["trial_reason"]) == (TRIAL_REVERTED, R_SILENCE)
+        assert rig.app.pid.source() is before and st["mode"] == MODE_SPEED
+        assert 0 < rig.app.target_q4 < 150 * RPM_ONE  # ramping down, on the table before
+        _load(rig, _TABLE, run=0)  # late: the dead host's frames
+        assert rig.request(p.T_TRIAL, _GAINS + (60_000, 3 * RPM_ONE, 60 * RPM_ONE, 1)) == (
+            "nak", p.E_OUT_OF_RANGE, p.NO_FIELD)
+        hill = (p.TARGET_LOAD, -round(0.05 * 2**15), 1000)
+        assert rig.request(p.T_STEP, hill)[:2] == ("nak", p.E_OUT_OF_RANGE)
+        assert rig.app.pid.source() is before and not rig.app.trial.running()
+        rig.step(400)
+        assert rig.app.mode == 0 and rig.app.pid.source() is before
     finally:
         _done(rig)
 
