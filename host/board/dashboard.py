@@ -30,6 +30,7 @@ from firmware.fixedpoint import RPM_ONE
 from host import faults
 from host.board import capture, motion, settle, state, trial
 from host.board import link as linkmod
+from host.board import table as tablemod
 from host.errors import HostError
 from host.files import backupfile, gainsfile
 from host.files.gainsfile import Gains
@@ -83,8 +84,18 @@ class Predictor:
         return self._pool.submit(trial.predict, model, gains, q23, from_rpm, to_rpm,
                                  seconds).result()
 
+    def table(self, model: Model, gains: Gains, points, to_rpm: float):
+        return self._pool.submit(table_check, model, gains, points, to_rpm).result()
+
     def close(self) -> None:
         self._pool.shutdown(wait=False, cancel_futures=True)
+
+
+def table_check(model: Model, gains: Gains, points,
+                to_rpm: float) -> tuple[tuple[int, int, int], list[tuple[float, dict]]]:
+    """(the q23 gains the table ``points`` runs at ``to_rpm``, every entry's margins on
+    ``model``: `trial.entry_margins`), as `host trial` checks a table (in the worker)."""
+    return tablemod.entry_gains(points, to_rpm), trial.entry_margins(model, gains, points)
 
 
 class Session:
@@ -251,11 +262,12 @@ class Session:
             self.recorded else f"{path}: {self.recorded}"
 
     def start_trial(self, from_rpm: float, step_rpm: float, seconds: float, path: str) -> str:
-        """`host trial` of the loaded gains.json (its chosen method) at ``from_rpm``, on a link
-        of its own, in a thread: checked first on the loaded model as `host trial --model`
-        checks them (the page has no --force), then run under the board's supervisor, the
-        step's run log in ``path``; the wheel is at rest after it.  `trial_outcome` says how
-        it ended, a refusal included."""
+        """`host trial` of the loaded gains.json (its chosen method: its gain table if the file
+        holds one, as `host trial` tries it) at ``from_rpm``, on a link of its own, in a
+        thread: checked first on the loaded model as `host trial --model` checks them (a
+        table: every entry; the page has no --force), then run under the board's supervisor,
+        the step's run log in ``path``; the wheel is at rest after it.  `trial_outcome` says
+        how it ended, a refusal included."""
         if self.model is None or self.gains is None or self.predictor is None:
             raise HostError("a trial needs the gains and the model they were tuned on: start "
                             "the dashboard with --model and --gains")
@@ -272,18 +284,26 @@ class Session:
         motion.check_setpoint(r1, self.config, "the trial step's setpoint")
         motion.refuse_if_blocked(self.link)
         name, q23 = gainsfile.choose(self.gains, None)
+        points = gainsfile.table(self.gains)  # the chosen method's table, as host trial tries
+        what = f"{name}'s gains" if points is None else f"{name}'s table of {len(points)} points"
         self.trial_outcome = None
         model, gains, predictor = self.model, self.gains, self.predictor
 
         def run() -> None:
+            nonlocal q23
             try:
                 try:  # off the page's event loop: it waits for the predictor
+                    if points is not None:  # every entry runs at its own speed
+                        q23, entries = predictor.table(model, gains, points, r1)
+                        problems = trial.table_problems(entries, "the model")
+                        if problems:
+                            raise HostError(f"refusing to try {what}: " + "; ".join(problems))
                     margins, predicted = predictor.trial(model, gains, q23, r0, r1, seconds)
                 except ValueError as exc:
                     raise HostError(f"cannot predict the trial on the model: {exc}") from exc
                 problems = margin_problems(margins)
                 if problems:
-                    raise HostError(f"refusing to try {name}'s gains: " + "; ".join(problems)
+                    raise HostError(f"refusing to try {what}: " + "; ".join(problems)
                                     + " on the model")
                 with linkmod.Link(self.url) as lnk:
                     info = linkmod.hello(lnk)
@@ -291,17 +311,17 @@ class Session:
                     try:
                         band = trial.hold(lnk, info, r0, step_rpm, seconds, TRIAL_SETTLE_S)
                         result = trial.run(lnk, info, q23, r0, r1, seconds, band, path,
-                                           predicted, TRIAL_SETTLE_S)
+                                           predicted, TRIAL_SETTLE_S, points)
                         failed = False
                     finally:
                         settle.finish(lnk, stop_test=False, failed=failed)
-                self.trial_outcome = _trial_line(name, result)
+                self.trial_outcome = _trial_line(what, result)
             except HostError as exc:
                 self.trial_outcome = f"host: {exc}"
 
         self._trial = threading.Thread(target=run, name="dashboard trial", daemon=True)
         self._trial.start()
-        return (f"trial of {name}'s gains at {r0:g} -> {r1:g} rpm: checking them on the model, "
+        return (f"trial of {what} at {r0:g} -> {r1:g} rpm: checking them on the model, "
                 "then on the wheel (the board reverts them by itself unless the step matches "
                 "the prediction)")
 
@@ -333,12 +353,13 @@ class Session:
             self.predictor.close()
 
 
-def _trial_line(name: str, result: dict) -> str:
-    """The page's line for a trial that ended: kept or reverted, why, the step's ITAE."""
+def _trial_line(what: str, result: dict) -> str:
+    """The page's line for a trial of ``what`` (the method's gains or table) that ended: kept
+    or reverted, why, the step's ITAE."""
     figures = ""
     if result.get("measured"):
         figures = f"; step ITAE measured {result['measured']['itae']:.4g} s^2"
         if result.get("predicted"):
             figures += f", predicted {result['predicted']['itae']:.4g}"
     verdict = "kept" if result["kept"] else f"reverted: {result['why']}"
-    return f"trial of {name}'s gains: {verdict}{figures} (the wheel is at rest)"
+    return f"trial of {what}: {verdict}{figures} (the wheel is at rest)"

@@ -224,10 +224,39 @@ def test_the_predictions_compile_nothing_in_the_process_that_owns_the_port():
     assert out["itae"] == figures["itae"]
 
 
+def _table_gains(kp_scale: tuple[float, float, float]) -> gainsfile.Gains:
+    """The paper demo's set, with a table of it at 150, 200, 250 rpm, each kp scaled."""
+    import dataclasses
+
+    from tests.cli.test_trial import KD_Q23, KI_Q23, KP_Q23
+
+    points = [{"rpm": r, "kp_q23": round(KP_Q23 * s), "ki_q23": KI_Q23, "kd_q23": KD_Q23}
+              for r, s in zip((150.0, 200.0, 250.0), kp_scale, strict=True)]
+    return dataclasses.replace(gains(KP_Q23, KI_Q23, KD_Q23),
+                               schedule={"by": "setpoint", "points": points})
+
+
+def _session_trial(shared: str, g: gainsfile.Gains, path) -> str | None:
+    """The trial button's own code (`Session.start_trial`) on a session loaded with ``g``:
+    how it ended."""
+    session = dashboard.Session(shared, model=paper_model(), gains=g)
+    try:
+        said = session.start_trial(200, 10, 3, str(path))
+        deadline = time.monotonic() + 120
+        while session.trial_running() and time.monotonic() < deadline:
+            time.sleep(0.1)
+        return f"{said}\n{session.trial_outcome}"
+    finally:
+        session.close()
+
+
 def test_dashboard_trial_keeps_good_gains_and_refuses_unsafe_ones(tmp_path):
     """The page's trial button runs `host trial` on the loaded gains against the loaded model:
     on the emulator's paper plant (its exact G(s) is the model) good gains are kept and the
-    board runs them after; gains unstable on the model are refused before the board sees them."""
+    board runs them after; gains unstable on the model are refused before the board sees them.
+    A file with a gain table tries the table, as `host trial` does (kept: the board runs it
+    whole), not its single set, every entry checked on the model first: one whose fast end
+    misses the phase margin is refused, naming the entries' speeds."""
     from tests.cli.test_trial import KD_Q23, KI_Q23, KP_Q23
 
     model_path, gains_path = str(tmp_path / "model.json"), str(tmp_path / "gains.json")
@@ -265,6 +294,11 @@ def test_dashboard_trial_keeps_good_gains_and_refuses_unsafe_ones(tmp_path):
                 refused = session.trial_outcome
             finally:
                 session.close()
+            tried = _table_gains((0.9, 1.0, 1.1))
+            table_kept = _session_trial(shared, tried, tmp_path / "table.csv")
+            table_st = json.loads(host("status", shared, "--json").stdout)
+            table_refused = _session_trial(shared, _table_gains((1.0, 1.0, 6.0)),
+                                           tmp_path / "wild-table.csv")
     finally:
         ctx.close()
         pw.stop()
@@ -276,3 +310,14 @@ def test_dashboard_trial_keeps_good_gains_and_refuses_unsafe_ones(tmp_path):
     run = read_run(str(tmp_path / "trial.csv"))
     assert run.lost_frames == 0 and 210 in run.setpoint_rpm
     assert not (tmp_path / "wild.csv").exists()
+    assert table_kept is not None and table_kept.startswith(
+        "trial of firefly's table of 3 points at 200 -> 210 rpm: checking"), table_kept
+    assert "\ntrial of firefly's table of 3 points: kept; step ITAE" in table_kept, table_kept
+    assert table_st["schedule"] is not None, table_st  # the table runs, not the single set
+    assert tuple((round(pt["rpm"] * 16), pt["kp_q23"], pt["ki_q23"], pt["kd_q23"])
+                 for pt in table_st["schedule"]["points"]) == gainsfile.table(tried)
+    assert table_refused is not None and (
+        "\nhost: refusing to try firefly's table of 3 points: table entry at 228.6 rpm"
+        in table_refused), table_refused
+    assert "table entry at 250 rpm: phase margin 20.0 deg" in table_refused
+    assert not (tmp_path / "wild-table.csv").exists()
