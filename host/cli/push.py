@@ -9,9 +9,10 @@ Refused unless ``--force``: margins below the tuner's limits (`host.tuning.engin
 closed loop the tuner found unstable (a margin <= 0 or -inf), a margin not recorded (null), or a
 board whose control rate is not the one the gains were tuned for.  With ``--model`` and a table,
 every entry of the table's grid (`host.board.table.entries`: each runs at its own speed) must
-meet the margins too, all on that one model (gains.json keeps no model per speed).  A board
-reset anywhere in the sequence is an error that says what the board runs and whether the gains
-are saved (`push`).
+meet the margins too, all on that one model (gains.json keeps no model per speed); without it
+a table is pushed with a warning that its entries went unchecked.  A board reset anywhere in
+the sequence is an error that says what the board runs and whether the gains are saved
+(`push`).
 """
 
 from __future__ import annotations
@@ -207,6 +208,10 @@ def command(port: str, gains_path: str, method: str | None, save: bool, force: b
             _refuse_or_warn([f"tuned for {gains.rate_hz} Hz, the board runs {info.rate_hz} Hz"],
                             force, what)
         push(lnk, q23, save, points)
+    if points is not None and entries is None:  # the file records its single set's margins
+        click.echo(f"host: warning: the table's entries are not checked on a model: the margins "
+                   f"{gains_path} records are its single set's (--model MODEL.json checks each "
+                   "entry)", err=True)
     click.echo(f"{port}: method {name}" + ("" if points is None else
                                            f", a table of {len(points)} points by setpoint")
                + ", verified" + (", saved" if save else ", not saved (--save to keep)"))

@@ -163,6 +163,9 @@ def _print(port: str, name: str, q23, r: dict) -> None:
     click.echo(f"{port}: trial of method {name} ({gains}) at {r['from_rpm']:g} -> "
                f"{r['to_rpm']:g} rpm: " + ("kept" + (", saved" if r["saved"] else "")
                                             if r["kept"] else "reverted"))
+    if r.get("table_margins"):
+        click.echo("  every table entry on the model: " + trial.least_margins(
+            [(e["rpm"], e) for e in r["table_margins"]]))
     if "measured" in r:
         for key in ("overshoot_percent", "itae", "settling_time_s"):
             pred = "" if r["predicted"] is None else f" / predicted {r['predicted'][key]:.4g}"

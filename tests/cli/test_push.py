@@ -330,6 +330,8 @@ def test_a_table_is_pushed_verified_saved_and_replaced_by_another_method(tmp_pat
         r = run("push", sim.port, path, "--save")
         assert r.returncode == 0, r.stderr
         assert "a table of 3 points by setpoint, verified, saved" in r.stdout
+        assert r.stderr.startswith("host: warning: the table's entries are not checked on a "
+                                   "model"), r.stderr  # the file's margins are its single set's
         assert "at 200 rpm: kp 0.00238418579" in r.stdout
         from firmware.table import pack
 
