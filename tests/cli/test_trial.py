@@ -85,3 +85,23 @@ def test_a_table_trial_checks_every_entry_on_the_model_before_the_board_hears(tm
                    "table entry at 250 rpm: phase margin 20.0 deg", "one model for all speeds",
                    "--force")
     assert "at 221.4 rpm" not in r.stderr
+
+
+def test_each_table_entry_is_checked_with_the_gains_the_board_runs_at_its_speed():
+    """`host.board.table.entries`' speeds pick exactly their entries on the board's grid
+    (firmware.schedule.index), and each entry's margins are bit for bit those `trial.predict`
+    gives the entry's gains as one set: the table's check and the step's are one rule."""
+    from firmware.schedule import grid, index, steps
+    from host.board import table, trial
+
+    points = ((2400, KP_Q23, KI_Q23, KD_Q23), (3200, KP_Q23, KI_Q23, KD_Q23),
+              (4000, 6 * KP_Q23, KI_Q23, KD_Q23))
+    g = gains(KP_Q23, KI_Q23, KD_Q23)
+    rows = table.entries(points)
+    assert [q for _, q in rows] == grid(points) and len(rows) == 15
+    rpm_q4 = tuple(pt[0] for pt in points)
+    assert [index(rpm_q4, steps(3), round(rpm * 16)) for rpm, _ in rows] == list(range(15))
+    checked = trial.entry_margins(paper_model(), g, points)
+    for (rpm, margins), (_, q23) in zip(checked, rows, strict=True):
+        assert margins == trial.predict(paper_model(), g, q23, 200.0, 210.0, 1.0)[0], rpm
+    assert checked[0][1] != checked[-1][1]
