@@ -27,15 +27,27 @@ class Running:
     entry: int | None
 
 
+FIRST_POINT_TIMEOUT_S = 2.0  # point 0 may make the board load its table code first
+
+
 def send(lnk: linkmod.Link, points, run: bool) -> None:
-    """Load ``points`` on the board; HostError (Refused) naming the point it refused."""
+    """Load ``points`` on the board; HostError (Refused) naming the point it refused.  The
+    board imports firmware/table.py and schedule.py at its first table frame (a board that
+    never runs a table pays nothing for them), which from source takes longer than the link's
+    reply timeout: point 0 waits up to `FIRST_POINT_TIMEOUT_S` per try."""
     n = len(points)
-    for i, pt in enumerate(points):
-        try:
-            lnk.request(p.T_TABLE, (1 if run else 0, i, n, *pt))
-        except Refused as exc:
-            raise Refused(f"{exc} (table point {i} of {n}: rpm_q4 {pt[0]}, kp_q23 {pt[1]}, "
-                          f"ki_q23 {pt[2]}, kd_q23 {pt[3]})", exc.error) from exc
+    timeout_s = lnk.timeout_s
+    lnk.timeout_s = max(timeout_s, FIRST_POINT_TIMEOUT_S)
+    try:
+        for i, pt in enumerate(points):
+            try:
+                lnk.request(p.T_TABLE, (1 if run else 0, i, n, *pt))
+            except Refused as exc:
+                raise Refused(f"{exc} (table point {i} of {n}: rpm_q4 {pt[0]}, kp_q23 "
+                              f"{pt[1]}, ki_q23 {pt[2]}, kd_q23 {pt[3]})", exc.error) from exc
+            lnk.timeout_s = timeout_s
+    finally:
+        lnk.timeout_s = timeout_s
 
 
 def read(lnk: linkmod.Link) -> Running | None:

@@ -430,3 +430,29 @@ def test_push_with_the_model_checks_every_table_entry_not_only_the_single_set(tm
         assert "table entry at 250 rpm" in r.stderr
         st = json.loads(run("status", sim.port, "--json").stdout)
     assert [pt["kp_q23"] for pt in st["schedule"]["points"]][-1] == round(FIREFLY[0] * 6)
+
+
+class _LoadsTableCode(Peer):
+    """A board that takes 1.2 s over its first table frame (importing its table code from
+    source on a loaded machine): longer than the link's three tries of 0.3 s."""
+
+    def _answer(self, ftype, seq, payload):
+        import time
+
+        from firmware import protocol_host as p
+
+        if ftype == p.T_TABLE and p.T_TABLE not in self.commands:
+            time.sleep(1.2)
+        return super()._answer(ftype, seq, payload)
+
+
+def test_a_tables_first_point_waits_for_the_board_to_load_its_table_code():
+    from firmware import protocol_host as p
+    from host.board import table
+    from host.board.link import Link
+
+    points = ((2400, 16_000, 80_000, 0), (3200, 20_000, 90_000, 300))
+    with _LoadsTableCode(rate_hz=200) as peer, Link(peer.path) as lnk:
+        table.send(lnk, points, run=False)
+        assert lnk.timeout_s == 0.3  # the other commands keep the link's own
+        assert peer.commands.count(p.T_TABLE) == 2  # each point once: no retry acted twice
