@@ -26,7 +26,7 @@ from concurrent.futures import ProcessPoolExecutor
 import numpy as np
 
 from firmware import protocol_host as protocol
-from firmware.fixedpoint import RPM_ONE
+from firmware.fixedpoint import GAIN_Q, RPM_ONE
 from host import faults
 from host.board import capture, motion, settle, state, trial
 from host.board import link as linkmod
@@ -50,11 +50,16 @@ TRIAL_STATES = {protocol.TRIAL_NONE: "none", protocol.TRIAL_RUNNING: "running",
 def predict(model: Model, gains: Gains, from_rpm: float, to_rpm: float,
             seconds: float) -> tuple[np.ndarray, np.ndarray]:
     """The tuner's step response (t s, rpm) of ``gains`` on ``model``: the firmware's
-    fixed-point loop (`engine.evaluate`), from ``from_rpm`` held steady to ``to_rpm``."""
+    fixed-point loop (`engine.evaluate`), from ``from_rpm`` held steady to ``to_rpm``.  A file
+    with a gain table is predicted with the table's entry for ``to_rpm``, which the board runs
+    from the step's first period (as `host step` predicts it), not with its single set."""
+    points = gainsfile.table(gains)
+    k = ([gains.kp, gains.ki, gains.kd] if points is None else
+         [g / (1 << GAIN_Q) for g in tablemod.entry_gains(points, to_rpm)])
     try:
-        ev = engine.predict_step(model.num, model.den, loopconfig.from_gains(gains),
-                                 [gains.kp, gains.ki, gains.kd], from_rpm, to_rpm, seconds,
-                                 record=True, dead_time_s=model.dead_time_s)
+        ev = engine.predict_step(model.num, model.den, loopconfig.from_gains(gains), k,
+                                 from_rpm, to_rpm, seconds, record=True,
+                                 dead_time_s=model.dead_time_s)
     except ValueError as exc:
         raise HostError(f"cannot predict the step {from_rpm:g} -> {to_rpm:g} rpm: {exc}") from exc
     assert ev.run.rpm is not None

@@ -7,6 +7,7 @@ Set UPDATE_SCREENSHOT=1 to refresh docs/dashboard.png from this test's page.
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 import os
@@ -226,8 +227,6 @@ def test_the_predictions_compile_nothing_in_the_process_that_owns_the_port():
 
 def _table_gains(kp_scale: tuple[float, float, float]) -> gainsfile.Gains:
     """The paper demo's set, with a table of it at 150, 200, 250 rpm, each kp scaled."""
-    import dataclasses
-
     from tests.cli.test_trial import KD_Q23, KI_Q23, KP_Q23
 
     points = [{"rpm": r, "kp_q23": round(KP_Q23 * s), "ki_q23": KI_Q23, "kd_q23": KD_Q23}
@@ -321,3 +320,22 @@ def test_dashboard_trial_keeps_good_gains_and_refuses_unsafe_ones(tmp_path):
         in table_refused), table_refused
     assert "table entry at 250 rpm: phase margin 20.0 deg" in table_refused
     assert not (tmp_path / "wild-table.csv").exists()
+
+
+def test_a_step_under_the_files_table_is_predicted_with_the_entry_of_its_setpoint():
+    """The dashboard's step prediction of a file with a gain table: the table's entry for the
+    step's setpoint (what the board runs from the step's first period, as `host step`
+    predicts), not the file's single set."""
+    from host.board import table
+    from host.tuning import engine, loopconfig
+
+    g = _table_gains((0.8, 1.0, 1.6))
+    q23 = table.entry_gains(gainsfile.table(g), 240.0)
+    _, rpm = dashboard.predict(paper_model(), g, 230.0, 240.0, 1.0)
+    m = paper_model()
+    want = engine.predict_step(m.num, m.den, loopconfig.from_gains(g),
+                               [v / 2**23 for v in q23], 230.0, 240.0, 1.0, record=True)
+    single = dashboard.predict(paper_model(), dataclasses.replace(g, schedule=None), 230.0,
+                               240.0, 1.0)[1]
+    assert want.run.rpm is not None
+    assert list(rpm) == list(want.run.rpm[:, 0]) and list(rpm) != list(single)
