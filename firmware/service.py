@@ -190,7 +190,7 @@ class Service:
         if ftype == p.T_TABLE:
             if values[0] and app.trial.running():  # the trial's fallback would be lost
                 return -1, p.pack_nak(ftype, seq, p.E_BUSY)
-            bad, table = self._tables().point(values)
+            bad, table = self._tables().point(values, app.conn_id)
             if table is not None:
                 app.pid.stage(table)  # replaces the gains, as set_gains
             return bad, None if bad >= 0 else p.pack_ack(ftype, seq)
@@ -235,9 +235,9 @@ class Service:
         if not app.speed_held():
             return p.NO_FIELD, None  # no speed held to try the gains at: set a setpoint first
         cfg = app.config
-        if values[6]:  # the table held by T_TABLE (run 0), used once
+        if values[6]:  # the table held by T_TABLE (run 0) since the motor last rested, once
             tab = self._tab
-            if tab is None or tab.held is None:
+            if tab is None or tab.held is None or tab.conn_id != app.conn_id:
                 return 6, None
             trial = tab.held
             tab.held = None

@@ -18,7 +18,7 @@ _V_TABLE = 2
 
 class Tables:
     """The table being received (``table`` frames, in order from point 0) and the one held
-    for a trial (``held``), at this rate and filter."""
+    for a trial (``held``, under the connection id ``conn_id``), at this rate and filter."""
 
     def __init__(self, rate_hz, d_filter_hz):
         self.rate_hz = rate_hz
@@ -27,10 +27,11 @@ class Tables:
         self.n = 0
         self.held = None
 
-    def point(self, values):
+    def point(self, values, conn_id):
         """One ``table`` frame (run, index, count, rpm_q4, kp, ki, kd): (the bad field or -1,
         the complete table to run now or None).  A bad point voids the table; the last point
-        makes the grid, and holds the table for a trial (``held``) when run is 0."""
+        makes the grid, and holds the table for a trial (``held``) when run is 0, under the
+        board's connection id ``conn_id``: a trial frame after the motor rested is not its."""
         i = values[1]
         n = values[2]
         if i == 0:
@@ -52,6 +53,7 @@ class Tables:
         if values[0]:
             return -1, table
         self.held = table
+        self.conn_id = conn_id
         return -1, None
 
     def build(self, points):

@@ -211,6 +211,29 @@ def test_a_table_trial_reverts_on_silence_and_no_trial_starts_on_the_comm_timeou
         _done(rig)
 
 
+def test_a_table_held_before_the_motor_rested_is_no_later_trials():
+    """A table held for a trial (run 0) whose trial frame comes only after the motor rested
+    and a speed is held again (a late copy, from a host that since went: another may hold
+    the wheel now) is refused; the same frames in one run try it."""
+    rig = _rig("tablate")
+    try:
+        window = (60_000, 3 * RPM_ONE, 60 * RPM_ONE, 1)
+        _hold(rig, 150)
+        _load(rig, _TABLE, run=0)
+        rig.ok(p.T_SET_SETPOINT, (0,))  # at rest: a new connection id
+        rig.step(2)
+        _hold(rig, 150)
+        before = rig.app.pid.source()
+        assert rig.request(p.T_TRIAL, _GAINS + window) == ("nak", p.E_OUT_OF_RANGE, 6)
+        assert rig.app.pid.source() is before and not rig.app.trial.running()
+        _load(rig, _TABLE, run=0)  # held in this run: its trial runs it
+        rig.ok(p.T_TRIAL, _GAINS + window)
+        rig.step(2)
+        assert rig.app.trial.running() and _running(rig)[0] == _TABLE
+    finally:
+        _done(rig)
+
+
 def test_a_running_trial_refuses_a_table_that_would_replace_its_fallback():
     rig = _rig("tabbusy")
     try:
