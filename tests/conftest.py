@@ -32,10 +32,10 @@ if signal.getsignal(signal.SIGINT) == signal.SIG_IGN:
 # files in collection order: these start first, so none of them starts last and runs alone.
 LONG_FIRST = ("test_chain.py", "test_operate.py", "test_identify_closed_loop_sil.py",
               "test_dashboard.py", "test_hill_sil.py", "test_schedule_sil.py",
-              "test_mpplugin.py", "test_autotune.py", "test_trial.py", "test_paper_step.py",
-              "test_survey_sil.py", "test_firefly.py", "test_identify_emulator.py",
-              "test_tune_schedule_sil.py", "test_serve.py", "test_robustness.py",
-              "test_fuzz.py")
+              "test_table_trial_sil.py", "test_mpplugin.py", "test_autotune.py", "test_trial.py",
+              "test_paper_step.py", "test_survey_sil.py", "test_firefly.py",
+              "test_identify_emulator.py", "test_tune_schedule_sil.py", "test_serve.py",
+              "test_robustness.py", "test_fuzz.py")
 
 
 def pytest_collection_modifyitems(items: list) -> None:
