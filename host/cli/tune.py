@@ -93,6 +93,10 @@ def _parse_relay(text: str | None) -> zn.Ultimate | None:
               help="Step (and hill) length in s.")
 @click.option("--max-ms", type=float, default=limits.MAX_MS, show_default=True,
               help="Hard limit on the peak sensitivity max |1/(1+L)|.")
+@click.option("--max-duty-noise", type=float, default=limits.MAX_DUTY_NOISE,
+              show_default=True,
+              help="Hard limit on the duty's std from the speed measurement's noise "
+                   "(fraction of full duty: the table's duty noise; docs/tuning.md).")
 @click.option("--hill", "hill_duty", type=float, default=-0.05, show_default=True,
               help="The hill: a duty step at the plant's input (negative: uphill).")
 @click.option("--noise-rpm", type=float, default=None,
@@ -132,13 +136,15 @@ def _parse_relay(text: str | None) -> zn.Ultimate | None:
 @click.option("--json", "as_json", is_flag=True, help="Print gains.json to stdout.")
 @click.option("--force", is_flag=True, help="Tune a model that failed identify's fit gate.")
 def command(model_path, survey_path, method, objective, setpoint_rpm, from_rpm, horizon_s, max_ms,
-            hill_duty, noise_rpm, pole_pairs, hall_avg, edge_jitter_us, relay_text, seed, runs,
-            rate_hz, d_filter_hz, duty_max_pct, duty_slew_pct_per_s, accel_limit, delay_samples,
-            bounds_text, max_overshoot, out_path, plot_path, as_json, force):
+            max_duty_noise, hill_duty, noise_rpm, pole_pairs, hall_avg, edge_jitter_us,
+            relay_text, seed, runs, rate_hz, d_filter_hz, duty_max_pct, duty_slew_pct_per_s,
+            accel_limit, delay_samples, bounds_text, max_overshoot, out_path, plot_path, as_json,
+            force):
     """Tune the speed PID for MODEL.json (or each speed of --schedule SURVEY.json) on the
     firmware's fixed-point loop."""
     bounds = _parse_bounds(bounds_text)
     relay = _parse_relay(relay_text)
+    plant.check_limits(max_ms, max_duty_noise)
     if delay_samples < 0:
         raise HostError("--delay must be >= 0 (delay_samples)")
     config = loopconfig.LoopConfig(rate_hz=rate_hz, d_filter_hz=d_filter_hz,
@@ -158,9 +164,9 @@ def command(model_path, survey_path, method, objective, setpoint_rpm, from_rpm, 
                             f"{', '.join(clash)}")
         from host.cli import tune_schedule
 
-        opts = tune_schedule.Options(horizon_s, max_ms, hill_duty, noise_rpm, pole_pairs,
-                                     hall_avg, edge_jitter_us, seed, runs, config, bounds,
-                                     max_overshoot, force, as_json)
+        opts = tune_schedule.Options(horizon_s, max_ms, max_duty_noise, hill_duty, noise_rpm,
+                                     pole_pairs, hall_avg, edge_jitter_us, seed, runs, config,
+                                     bounds, max_overshoot, force, as_json)
         gains, report = tune_schedule.run(survey_path, opts)
         if out_path:
             gainsfile.write(out_path, gains)
@@ -171,7 +177,7 @@ def command(model_path, survey_path, method, objective, setpoint_rpm, from_rpm, 
     plant_delay = int(round(model.dead_time_s * rate_hz))
     ride = plant.ride(model, hill_duty, noise_rpm, pole_pairs, hall_avg, edge_jitter_us, from_rpm)
     problem = plant.problem(model, objective, setpoint_rpm, horizon_s, config, max_overshoot,
-                            from_rpm, max_ms, ride, plant_delay)
+                            from_rpm, max_ms, ride, plant_delay, max_duty_noise)
     if accel_limit is not None:
         problem = dataclasses.replace(problem, accel_limit_rpm_per_s=accel_limit)
         try:
@@ -210,6 +216,8 @@ def _missed(problem, ev) -> str:
         out.append("GM")
     if row["phase_margin_deg"] < lim.min_phase_margin_deg:
         out.append("PM")
+    if not row.get("duty_noise", 0.0) <= lim.max_duty_noise:
+        out.append("noise")
     if not math.isfinite(m.settling_time_s[0]):
         out.append("settle")
     return ",".join(out) or "ok"

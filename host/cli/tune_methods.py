@@ -38,8 +38,8 @@ def check_gate(model: plant.Model, force: bool) -> None:
 def limits_text(problem: engine.Problem) -> str:
     lim = problem.limits
     return (f"Ms <= {lim.max_ms:g}, GM >= {lim.min_gain_margin_db:g} dB, PM >= "
-            f"{lim.min_phase_margin_deg:g} deg, the step settles within "
-            f"{problem.horizon_s:g} s")
+            f"{lim.min_phase_margin_deg:g} deg, duty noise <= {lim.max_duty_noise:g} std, "
+            f"the step settles within {problem.horizon_s:g} s")
 
 
 class FireflyRuns(NamedTuple):
@@ -110,6 +110,7 @@ def gains_doc(problem, results, best, sha, ff_runs: FireflyRuns | None, widened,
                  "setpoint_rpm": problem.setpoint_rpm, "from_rpm": problem.from_rpm,
                  "units": objectives.OBJECTIVES[problem.objective],
                  "max_ms": problem.limits.max_ms,
+                 "max_duty_noise": problem.limits.max_duty_noise,
                  "min_gain_margin_db": problem.limits.min_gain_margin_db,
                  "min_phase_margin_deg": problem.limits.min_phase_margin_deg,
                  "hill_duty": problem.ride.hill_duty, "noise_rpm": problem.ride.noise_rpm,

@@ -28,6 +28,7 @@ class Options:
 
     horizon_s: float
     max_ms: float
+    max_duty_noise: float
     hill_duty: float
     noise_rpm: float | None
     pole_pairs: int
@@ -104,7 +105,8 @@ def _problem(sp: _Speed, rpm: float, opts: Options) -> engine.Problem:
                       opts.hall_avg, opts.edge_jitter_us, rpm)
     try:
         return plant.problem(sp.model, "ride", None, opts.horizon_s, opts.config,
-                             opts.max_overshoot, rpm, opts.max_ms, ride, sp.plant_delay)
+                             opts.max_overshoot, rpm, opts.max_ms, ride, sp.plant_delay,
+                             opts.max_duty_noise)
     except HostError as exc:
         raise HostError(f"the ride at {rpm:g} rpm on the {sp.rpm:g} rpm model: {exc}") from None
 

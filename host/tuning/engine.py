@@ -47,12 +47,15 @@ class Limits:
     """Hard limits: a gain set that misses one is never chosen (`Evaluation.feasible`).
 
     ``max_ms`` is the peak sensitivity max |1/(1+L)|; the margins are those of the discrete
-    loop; and the step must settle (inside +-2 %, so with no offset) within the horizon.
+    loop; ``max_duty_noise`` the duty's std from the speed measurement's noise (`Ride`'s
+    ``noise_rpm`` through C/(1+L)); and the step must settle (inside +-2 %, so with no
+    offset) within the horizon.
     """
 
     max_ms: float = limits.MAX_MS
     min_gain_margin_db: float = limits.MIN_GAIN_MARGIN_DB
     min_phase_margin_deg: float = limits.MIN_PHASE_MARGIN_DEG
+    max_duty_noise: float = limits.MAX_DUTY_NOISE
 
 
 # The ride objective's weights, chosen on training plants the benchmark does not report
@@ -152,9 +155,10 @@ class HillMetrics:
 class Evaluation:
     """Quantised gains (N, 3) with their step metrics, margins and penalised cost.
 
-    ``hill`` and ``duty_noise`` (duty std from the measurement's noise) are computed for the
-    ride objective and when `evaluate` is asked for ``full`` figures (None otherwise);
-    ``feasible`` says where every hard limit (`Limits`) holds.
+    ``hill`` is computed for the ride objective and when `evaluate` is asked for ``full``
+    figures, ``duty_noise`` (duty std from the measurement's noise) then and wherever there
+    are hard limits (None otherwise); ``feasible`` says where every hard limit (`Limits`)
+    holds.
     """
 
     gains: np.ndarray
@@ -228,6 +232,7 @@ def evaluate(problem: Problem, gains: np.ndarray, record: bool = False,
                 raise
             nan = np.full(sg.size, np.nan)
             hill = HillMetrics(nan, nan, nan)
+    if ride or full or problem.limits is not None:  # the noise limit is a hard limit
         gain = discrete.duty_noise_gain(problem.plant, ctl, problem.config.delay_samples)
         noise = np.full_like(gain, np.inf)
         np.multiply(problem.ride.noise_rpm, gain, out=noise, where=np.isfinite(gain))
@@ -248,7 +253,7 @@ def score(problem: Problem, m: metrics.StepMetrics, mg: discrete.Margins,
         cost = base * _penalty(m, mg, problem) * _reference_penalty(m, hill, problem)
     else:
         cost = m.objective(problem.objective) * _penalty(m, mg, problem)
-    misses = _hard_misses(m, mg, problem)
+    misses = _hard_misses(m, mg, noise, problem)
     cost = cost * (1.0 + _HARD_WEIGHT * misses)  # 1 where there are no limits
     return np.where(mg.stable, cost, np.inf), mg.stable & (misses == 0)
 
@@ -326,9 +331,10 @@ def _hill_kernel(rpm, hold, band, measure, iae, peak, last):
                 last[j] = k
 
 
-def _hard_misses(m: metrics.StepMetrics, mg: discrete.Margins,
+def _hard_misses(m: metrics.StepMetrics, mg: discrete.Margins, noise: np.ndarray | None,
                  problem: Problem) -> np.ndarray:
-    """Each candidate's relative violation of the hard limits (0 where all hold)."""
+    """Each candidate's relative violation of the hard limits (0 where all hold); ``noise``
+    the duty noise std (needed when there are limits)."""
     lim = problem.limits
     if lim is None:
         return np.zeros_like(m.itae)
@@ -338,6 +344,7 @@ def _hard_misses(m: metrics.StepMetrics, mg: discrete.Margins,
             lim.min_gain_margin_db, 1.0)
         miss += np.maximum(0.0, lim.min_phase_margin_deg - mg.phase_margin_deg) / max(
             lim.min_phase_margin_deg, 1.0)
+        miss += np.maximum(0.0, noise - lim.max_duty_noise) / lim.max_duty_noise
     miss = np.where(np.isfinite(miss), miss, 1e6)
     return miss + np.where(np.isfinite(m.settling_time_s), 0.0, 1.0)
 

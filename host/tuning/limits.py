@@ -9,6 +9,9 @@ from __future__ import annotations
 MAX_MS = 1.7  #: peak sensitivity max |1/(1+L)|
 MIN_GAIN_MARGIN_DB = 6.0
 MIN_PHASE_MARGIN_DEG = 30.0
+#: the duty's std from the speed measurement's noise (fraction of full duty; docs/tuning.md,
+#: "The duty's noise: a hard limit")
+MAX_DUTY_NOISE = 0.05
 
 
 def margin_problems(row: dict) -> list[str]:

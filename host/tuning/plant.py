@@ -59,7 +59,8 @@ def dc_rpm(model: Model) -> float:
 
 def problem(model: Model, objective, setpoint_rpm, horizon_s, config, max_overshoot,
              from_rpm=None, max_ms=limits.MAX_MS, ride: engine.Ride | None = None,
-             plant_delay: int = 0) -> engine.Problem:
+             plant_delay: int = 0,
+             max_duty_noise: float = limits.MAX_DUTY_NOISE) -> engine.Problem:
     """The tuning problem; the plant behind ``plant_delay`` periods of its own dead time."""
     if not (0 < config.duty_max_pct <= 100 and config.duty_slew_pct_per_s > 0):
         raise HostError("--duty-max-pct must be 1..100 and --duty-slew-pct-per-s > 0")
@@ -72,8 +73,7 @@ def problem(model: Model, objective, setpoint_rpm, horizon_s, config, max_oversh
         raise HostError(f"cannot tune: {exc}") from exc
     if not (math.isfinite(horizon_s) and 0 < horizon_s <= 600):
         raise HostError("--horizon must be > 0 and at most 600 s")
-    if not (math.isfinite(max_ms) and max_ms > 1):
-        raise HostError(f"--max-ms {max_ms:g} must be > 1")
+    check_limits(max_ms, max_duty_noise)
     if from_rpm is None:
         from_rpm = operating_rpm(model) if objective == "ride" else 0.0
     if setpoint_rpm is None:
@@ -87,7 +87,8 @@ def problem(model: Model, objective, setpoint_rpm, horizon_s, config, max_oversh
                         f"setpoint {setpoint_rpm:g} rpm")
     problem = engine.Problem(plant, config, setpoint_rpm, horizon_s, objective,
                              engine.Constraints(max_overshoot_percent=max_overshoot), from_rpm,
-                             engine.Limits(max_ms=max_ms), ride or engine.Ride())
+                             engine.Limits(max_ms=max_ms, max_duty_noise=max_duty_noise),
+                             ride or engine.Ride())
     try:
         problem.start()
         if objective == "ride":
@@ -100,6 +101,15 @@ def problem(model: Model, objective, setpoint_rpm, horizon_s, config, max_oversh
     except ValueError as exc:
         raise HostError(f"--from-rpm {from_rpm:g}: {exc}") from exc
     return problem
+
+
+def check_limits(max_ms: float, max_duty_noise: float) -> None:
+    """The hard limits a user gives (`host tune --max-ms`, `--max-duty-noise`), checked."""
+    if not (math.isfinite(max_ms) and max_ms > 1):
+        raise HostError(f"--max-ms {max_ms:g} must be > 1")
+    if not (math.isfinite(max_duty_noise) and max_duty_noise > 0):
+        raise HostError(f"--max-duty-noise {max_duty_noise:g} must be finite and > 0 "
+                        "(a duty std, fraction of full duty)")
 
 
 def predict_step(model: Model, config: dict, q23: tuple[int, int, int], from_rpm: float,

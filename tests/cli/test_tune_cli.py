@@ -105,6 +105,10 @@ def test_json_output_is_the_gains_document(motor_model, capsys):
     (["--from-rpm", "200", "--setpoint", "200"], "differ from the setpoint"),
     (["--from-rpm", "-1", "--setpoint", "200"], "--from-rpm -1"),
     (["--accel-limit-rpm-per-s", "0"], "--accel-limit-rpm-per-s 0"),
+    (["--max-duty-noise", "0"], "--max-duty-noise 0 must be finite and > 0"),
+    (["--max-duty-noise", "-0.1"], "--max-duty-noise -0.1 must be"),
+    (["--max-duty-noise", "nan"], "--max-duty-noise nan must be"),
+    (["--max-duty-noise", "inf"], "--max-duty-noise inf must be"),
 ])
 def test_bad_options_are_one_line_errors(motor_model, capsys, args, message):
     assert main(["tune", motor_model, "--method", "rules", *args]) == 1
@@ -166,7 +170,11 @@ def test_several_firefly_runs_keep_the_lowest_cost_and_record_its_seed(motor_mod
     assert main(["tune", motor_model, "--method", "firefly", "--objective", "itae", "--setpoint",
                  "200", "--horizon", "3", "--seed", "4", "--runs", "3", "--json"]) == 0
     doc = json.loads(capsys.readouterr().out)
-    problem = plant.problem(MOTOR, "itae", 200.0, 3.0, loopconfig.LoopConfig(), 10.0)
+    # host tune's problem: the hall estimator's noise at the model's operating point, for the
+    # duty noise limit (a hard limit on every objective)
+    ride = plant.ride(MOTOR, -0.05, None, Config.pole_pairs, Config.hall_n_avg, 20.0, None)
+    problem = plant.problem(MOTOR, "itae", 200.0, 3.0, loopconfig.LoopConfig(), 10.0,
+                            ride=ride)
     costs = {s: engine.tune_firefly(problem, None, firefly.Settings(), s).cost
              for s in (4, 5, 6)}
     kept = min(costs, key=costs.get)
@@ -298,3 +306,28 @@ def test_the_ride_never_chooses_a_set_that_a_qualifying_rule_beats_on_both():
     results["firefly"] = Ev(0.01, 0.9, 1.0)
     assert choice.choose(problem, results) == "firefly"
     assert not choice.beats_rules(results, "firefly")
+
+
+def test_a_set_above_the_duty_noise_limit_is_never_chosen(motor_model, capsys):
+    """The duty noise is a hard limit like Ms: marked `noise` in the table's limits column,
+    never chosen, and with no set under it `host tune` says so and fails; gains.json records
+    the limit.  On MOTOR at 0.43 rpm of hall noise AMIGO's PID (duty noise ~0.015) is chosen
+    under the default and AMIGO's PI (~0.003) under 0.01."""
+    common = ["tune", motor_model, "--method", "rules", "--horizon", "3"]
+    assert main([*common, "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert doc["objective"]["max_duty_noise"] == 0.05  # the default: host.tuning.limits
+    noise = {k: row["duty_noise"] for k, row in doc["methods"].items()}
+    assert doc["method"] == "amigo-pid" and 0.01 < noise["amigo-pid"] < 0.05, noise
+    assert noise["amigo-pi"] < 0.01, noise
+    assert main([*common, "--max-duty-noise", "0.01", "--json"]) == 0
+    quiet = json.loads(capsys.readouterr().out)
+    assert quiet["method"] == "amigo-pi" and quiet["objective"]["max_duty_noise"] == 0.01
+    assert main([*common, "--max-duty-noise", "0.01"]) == 0
+    out = capsys.readouterr().out
+    row = next(line for line in out.splitlines() if line.strip().startswith("amigo-pid"))
+    assert row.split()[-1] == "noise" and "duty noise <= 0.01 std" in out
+    assert main([*common, "--max-duty-noise", "0.001", "-o", "x.json"]) == 1
+    out, err = capsys.readouterr()
+    assert err.startswith("host: no gain set meets the hard limits (") and err.count("\n") == 1
+    assert "duty noise <= 0.001 std" in err and "* chosen" not in out

@@ -5,7 +5,14 @@ Four held-out plants (issue 16: duty -> rpm, DC gain 400, operating point 200 rp
 second order, a lightly damped pair.  None was used to choose the ride's weights.  The
 evaluator runs `firmware.pid.Pid` and `firmware.failsafe.Failsafe` in a plain loop on a
 plant that scipy discretises, with the measurement quantised to rpm_q4 and one sample
-old, and takes Ms from python-control's frequency response of the discrete loop.
+old, and takes Ms from python-control's frequency response of the discrete loop, and the duty
+noise from tests/evaluator.py (python-control's H2 norm of C/(1+L), shared with neither).
+
+A rule set is compared when it meets the hard limits on the evaluator: Ms and the duty noise
+(a set above the noise limit buys its hill with a chattering duty; the tuner neither chooses
+it nor takes it as its reference).  On these four plants no SIMC/AMIGO set with Ms at or
+below the limit is above the noise limit; on the road's model every one is
+(tests/cli/test_tune_road.py).
 """
 
 import json
@@ -22,12 +29,14 @@ from firmware.fixedpoint import DUTY_ONE, GAIN_Q, RPM_MAX_Q4
 from firmware.pid import Pid, coefficients, period_us
 from host.cli import main
 from host.files import modelfile
+from host.tuning import limits
 
 RATE_HZ = 200
 DT = 1.0 / RATE_HZ
 R0, R1, HILL = 200.0, 210.0, -0.05
 HORIZON_S = 10.0
 MAX_MS = 1.7
+MAX_DUTY_NOISE = limits.MAX_DUTY_NOISE
 BASELINES = ("simc-pi", "simc-pid", "amigo-pi", "amigo-pid")
 
 
@@ -132,6 +141,15 @@ def _board(num, den, dead, row):
     return b
 
 
+def _duty_noise(num, den, dead, q23, noise_rpm):
+    """The evaluator's duty noise std of the q23 gains ``q23`` (kp, ki, kd order)."""
+    from tests.evaluator import evaluate
+
+    kp, ki, kd = (q / 2**GAIN_Q for q in q23)
+    return evaluate(num, den, dead_time_s=dead, kp=kp, ki=ki, kd=kd, noise_rpm=noise_rpm,
+                    horizon_s=0.05)["duty_noise_std"]
+
+
 def _q23(row):
     return {f"{k}_q23": int(round(row[k] * 2**GAIN_Q)) for k in ("kp", "ki", "kd")}
 
@@ -150,16 +168,23 @@ def test_ride_gains_beat_every_qualifying_textbook_set_on_the_step_and_the_hill(
     itae, settled = chosen.step()
     hill = chosen.hill_iae()
     ms = chosen.ms()
+    noise_rpm = doc["objective"]["noise_rpm"]
+    noise = _duty_noise(num, den, dead, chosen.gains, noise_rpm)
     assert settled, name
     assert ms <= MAX_MS * 1.002, (name, ms)
+    assert noise <= MAX_DUTY_NOISE * 1.002, (name, noise)
     row = doc["methods"][doc["method"]]  # the tuner's predictions are the evaluator's figures
     assert row["itae"] == pytest.approx(itae, rel=0.01) and row["ms"] == pytest.approx(
         ms, rel=0.005)
     assert row["hill_iae_rpm_s"] == pytest.approx(hill, rel=0.01)
-    beaten = 0
+    assert row["duty_noise"] == pytest.approx(noise, rel=0.01)
+    beaten, noisy = 0, []
     for rule in BASELINES:
         base = _board(num, den, dead, _q23(doc["methods"][rule]))
         if base.ms() > MAX_MS:
+            continue
+        if _duty_noise(num, den, dead, base.gains, noise_rpm) > MAX_DUTY_NOISE:
+            noisy.append(rule)  # misses a hard limit: not a set the ride must beat
             continue
         b_itae, _ = base.step()
         b_hill = base.hill_iae()
@@ -169,3 +194,4 @@ def test_ride_gains_beat_every_qualifying_textbook_set_on_the_step_and_the_hill(
     # a comparison, not a vacuous pass: the rules' FOPDT/SOPDT reductions miss the lightly
     # damped pair's resonance and their sets do not qualify there (unstable, Ms inf)
     assert beaten >= (0 if name == "lightly-damped" else 1), name
+    assert not noisy, (name, noisy)  # here every set with Ms at or below the limit is compared

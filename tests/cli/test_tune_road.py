@@ -1,0 +1,83 @@
+"""`host tune` on the emulated road's own model keeps the duty quiet: the duty noise limit.
+
+The road (`hil_sim.motor.Motor.small_signal_tf`: DC gain ~330 rpm/duty, a ~6 s mechanical pole)
+is where every SIMC and AMIGO set chatters (duty noise std 0.19-0.34 at 150 rpm from the hall
+estimator's 0.25 rpm): before the limit they qualified on Ms alone, the ride's reference was
+theirs, and matching their hill dragged the chosen set to a duty noise of 0.057 at 150 rpm and
+0.32 at 250 (docs/tuning.md, "The duty's noise: a hard limit").  The duty noise is checked on
+tests/evaluator.py (python-control), not the tuner's code.
+"""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+from hosttools import run
+
+from hil_sim.motor import RPM_PER_RAD_S, Motor, MotorParams, RoadLoad
+from host.cli import main
+from host.files import gainsfile, modelfile
+from host.tuning import limits
+from tests.evaluator import evaluate
+
+LIMIT = limits.MAX_DUTY_NOISE
+RULES = ("simc-pi", "simc-pid", "amigo-pi", "amigo-pid")
+
+
+def _road_model(path, rpm: float):
+    """The road motor linearised at ``rpm`` as model.json (exact: what is left is the loop);
+    (num, den)."""
+    num, den = Motor(MotorParams(), RoadLoad()).small_signal_tf(rpm / RPM_PER_RAD_S)
+    k = num[0] / den[-1]
+    modelfile.write_model(path, modelfile.Model(
+        num=num, den=den, sample_rate_hz=200.0, operating_point_duty=rpm / k,
+        operating_point_rpm=rpm, fit_estimation_percent=100.0, fit_validation_percent=100.0))
+    return num, den
+
+
+def _noise(num, den, row, noise_rpm, rpm):
+    return evaluate(num, den, kp=row["kp"], ki=row["ki"], kd=row["kd"], noise_rpm=noise_rpm,
+                    op_rpm=rpm, horizon_s=0.05)["duty_noise_std"]
+
+
+def test_the_roads_ride_set_keeps_the_duty_under_the_limit(tmp_path, capsys):
+    num, den = _road_model(tmp_path / "model.json", 150.0)
+    assert main(["tune", str(tmp_path / "model.json"), "--json"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    obj, chosen = doc["objective"], doc["methods"][doc["method"]]
+    assert obj["max_duty_noise"] == LIMIT
+    noise = _noise(num, den, chosen, obj["noise_rpm"], 150.0)
+    assert chosen["duty_noise"] == pytest.approx(noise, rel=0.01)
+    assert noise <= LIMIT * 1.002 and chosen["ms"] <= 1.7, chosen
+    # every rule set misses the noise limit (AMIGO's with Ms <= 1.7 too): none is chosen,
+    # none is the reference, and so none is what the chosen set is compared with
+    for rule in RULES:
+        assert _noise(num, den, doc["methods"][rule], obj["noise_rpm"], 150.0) > 2 * LIMIT
+    assert min(doc["methods"][r]["ms"] for r in RULES) <= 1.7
+    assert "reference_itae" not in obj and doc["method"] not in RULES
+
+
+def test_the_roads_schedule_keeps_the_duty_under_the_limit_at_every_speed(tmp_path):
+    """A survey of the road at 100, 175 and 250 rpm (`host survey`'s layout): the table's
+    points and the single set meet the limit at every speed and between; the hall noise grows
+    as rpm^2, so the single set is the one 250 rpm allows, and the table pays at 100 rpm."""
+    entries = []
+    for rpm in (100.0, 175.0, 250.0):
+        name = f"model_{rpm:g}rpm.json"
+        num, den = _road_model(tmp_path / name, rpm)
+        entries.append({"setpoint_rpm": rpm, "model": name, "dc_gain": num[0] / den[-1]})
+    (tmp_path / "survey.json").write_text(json.dumps({"format": "ebike-tune-survey",
+                                                      "version": 1, "speeds": entries}))
+    r = run("tune", "--schedule", str(tmp_path / "survey.json"), "-o",
+            str(tmp_path / "gains.json"))
+    assert r.returncode == 0, r.stderr
+    gains = gainsfile.read(tmp_path / "gains.json")
+    decision = gains.objective["schedule_decision"]
+    assert gains.objective["max_duty_noise"] == LIMIT
+    for row in decision["rows"]:
+        for which in ("single", "schedule"):
+            assert row[which]["duty_noise"] <= LIMIT and row[which]["feasible"], row
+    for name, row in gains.methods.items():
+        assert row["duty_noise"] <= LIMIT, (name, row)  # each speed's own set at its speed
+    assert decision["pays"], decision["reason"]
