@@ -4,9 +4,11 @@ a user types: `host step --hill` (the load step the firmware runs) and `host sim
 tuner predicts on the road motor's own linearised model (`hil_sim.motor.Motor.small_signal_tf`,
 so the model is exact and what is left is the loop).
 
-The 10 rpm step of a fast set (the road demo's kind) runs into the power stage's 20 A limit: the
+A 10 rpm step runs into the power stage's 20 A limit: for a deliberately aggressive set the
 tuner's linear loop predicts it 5x too good, and with the limit as the motor's acceleration at it
-(`--accel-limit-rpm-per-s`, (Kt i_max - T_load) / J at R0) within 20 %.
+(`--accel-limit-rpm-per-s`, (Kt i_max - T_load) / J at R0) within 20 %.  The tuner's own ride
+set for the road, from `host tune` on the model as a user runs it (quiet: its duty noise under
+the limit), is measured beside its prediction on the step and the hill (issue 16, item 7).
 """
 
 from __future__ import annotations
@@ -25,14 +27,16 @@ from hosttools import ROOT, gains, host, one_line_error
 from hil_sim.motor import RPM_PER_RAD_S, Motor, MotorParams, RoadLoad
 from host.files import gainsfile, modelfile
 from host.files.runlog import read_run
-from host.tuning import discrete, engine, loopconfig
+from host.tuning import discrete, engine, limits, loopconfig
 
 SPEED = 8  # simulated seconds per wall second (the comm timeout is 2 s of wall time at any)
 # The grade step's time is fixed on the emulator's clock before the host commands start: at
 # 4x their start-up on a loaded machine leaves the wheel time to reach R0 and settle first.
 GRADE_SPEED = 4
 R0, R1, HILL = 150.0, 160.0, -0.05
-FAST_Q23 = (2543631, 22045682, 21)  # `host tune` ride set for this model (kp 0.303, ki 2.63)
+# kp 0.303, ki 2.63: a 10 rpm step asks for 3 duty, deep into the 20 A limit (an old ride set
+# of `host tune`'s, from before the duty noise limit: its duty noise std is 0.076 at 150 rpm)
+AGGRESSIVE_Q23 = (2543631, 22045682, 21)
 GENTLE_Q23 = (83886, 167772, 0)  # kp 0.01, ki 0.02: a hill that dips 1.7 rpm
 # 1 % grade: m g sin(atan 0.01) r = 3.24 N m, through R / (Kt V_bus) (1 - dead band): 0.051 duty
 GRADE_PERCENT = 1.0
@@ -61,7 +65,9 @@ def files(tmp_path_factory):
     modelfile.write_model(out / "model.json", modelfile.Model(
         num=num, den=den, sample_rate_hz=200.0, operating_point_duty=R0 / k,
         operating_point_rpm=R0, fit_estimation_percent=100.0, fit_validation_percent=100.0))
-    gainsfile.write(out / "fast.json", gains(*FAST_Q23, gm_db=21.0, pm_deg=55.0))
+    gainsfile.write(out / "aggressive.json", gains(*AGGRESSIVE_Q23, gm_db=21.0, pm_deg=55.0))
+    tuned = host("tune", str(out / "model.json"), "-o", str(out / "tuned.json"), timeout=180)
+    assert tuned.returncode == 0, tuned.stderr  # the road's ride set, as a user gets it
     gainsfile.write(out / "gentle.json", gains(*GENTLE_Q23, gm_db=20.0, pm_deg=60.0))
     return out
 
@@ -94,9 +100,11 @@ def measured(files):
     limit = ("--accel-limit-rpm-per-s", f"{accel:.4g}")
     try:
         for name, gain_file, args in (
-                ("step", "fast.json", ("--rpm", str(R1), *model, *limit)),
-                ("step, no limit", "fast.json", ("--rpm", str(R1), *model)),
-                ("hill", "gentle.json", ("--hill", str(HILL), *model, *limit))):
+                ("step", "aggressive.json", ("--rpm", str(R1), *model, *limit)),
+                ("step, no limit", "aggressive.json", ("--rpm", str(R1), *model)),
+                ("hill", "gentle.json", ("--hill", str(HILL), *model, *limit)),
+                ("tuned step", "tuned.json", ("--rpm", str(R1), *model, *limit)),
+                ("tuned hill", "tuned.json", ("--hill", str(HILL), *model, *limit))):
             pushed = host("push", port, str(files / gain_file))
             assert pushed.returncode == 0, pushed.stderr
             r = host("step", port, "--from-rpm", str(R0), "--seconds", "3", *args, "--json",
@@ -112,18 +120,48 @@ def measured(files):
     return runs
 
 
+def _print(title: str, got: dict, keys: tuple[str, ...]) -> None:
+    """A measurement beside its prediction, for docs/tuning.md's road table (pytest -s)."""
+    print(f"\n{title}: " + ", ".join(f"{k} {got[k]:.4g} measured / {got['predicted'][k]:.4g}"
+                                     " predicted" for k in keys))
+
+
+STEP_KEYS = ("itae", "rise_time_s", "settling_time_s", "overshoot_percent")
+HILL_KEYS = ("hill_iae_rpm_s", "hill_max_dev_rpm", "hill_recovery_s")
+
+
 def test_the_current_limit_in_the_tuners_loop_predicts_the_road_step(measured):
-    got, fast = measured["step"], measured["step, no limit"]
+    got, linear = measured["step"], measured["step, no limit"]
     _, accel, _ = _road_physics()
+    _print("aggressive set's step, with the limit", got, STEP_KEYS)
+    _print("aggressive set's step, linear loop", linear, STEP_KEYS)
+    print(f"peak acceleration {got['accel_max_rpm_per_s']:.4g} rpm/s, the limit {accel:.4g}")
     assert got["accel_max_rpm_per_s"] == pytest.approx(accel, rel=0.1)  # the log shows it
     assert got["itae"] == pytest.approx(got["predicted"]["itae"], rel=0.2)
     assert got["rise_time_s"] == pytest.approx(got["predicted"]["rise_time_s"], rel=0.2)
-    assert fast["itae"] > 3 * fast["predicted"]["itae"]  # the linear loop alone: far off
+    assert linear["itae"] > 3 * linear["predicted"]["itae"]  # the linear loop alone: far off
+
+
+def test_the_tuners_own_road_set_is_quiet_and_measured_as_predicted(measured, files):
+    """`host tune`'s ride set on the road: duty noise under the limit, and its 10 rpm step
+    (into the current limit) and its hill measured within 20 % of the prediction."""
+    tuned = gainsfile.read(files / "tuned.json")
+    row = tuned.methods[tuned.method]
+    assert row["duty_noise"] <= tuned.objective["max_duty_noise"] == limits.MAX_DUTY_NOISE
+    step, hill = measured["tuned step"], measured["tuned hill"]
+    print(f"\ntuned ride set ({tuned.method}): kp {tuned.kp:.4g}, ki {tuned.ki:.4g}, kd "
+          f"{tuned.kd:.3g}, duty noise {row['duty_noise']:.3g}")
+    _print("tuned set's step", step, STEP_KEYS)
+    _print("tuned set's hill", hill, HILL_KEYS)
+    assert step["itae"] == pytest.approx(step["predicted"]["itae"], rel=0.2)
+    assert hill["hill_iae_rpm_s"] == pytest.approx(hill["predicted"]["hill_iae_rpm_s"], rel=0.2)
+    assert hill["hill_max_dev_rpm"] > 0.1  # deeper than the speed's resolution (1/16 rpm)
 
 
 def test_a_hill_on_the_board_is_the_predicted_one(measured):
     got = measured["hill"]
     pred = got["predicted"]
+    _print("gentle PI's hill", got, HILL_KEYS)
     assert got["hill_max_dev_rpm"] > 1.0  # a dip the measurement resolves (1/16 rpm steps)
     assert got["hill_iae_rpm_s"] == pytest.approx(pred["hill_iae_rpm_s"], rel=0.2)
     assert got["hill_max_dev_rpm"] == pytest.approx(pred["hill_max_dev_rpm"], rel=0.2)
@@ -189,6 +227,9 @@ def test_a_grade_step_on_the_emulated_road_is_the_hill_it_is_worth(files):
     problem = engine.Problem(*_model_problem(files), ride=engine.Ride(hill_duty=-grade_duty))
     pred, _ = engine.hill(problem, np.array([GENTLE_Q23]) / 2**23)
     got = engine.hill_metrics(speed, R0, engine.hill_band_rpm(1.0, 0.0), 1 / 200)
+    print(f"\n{GRADE_PERCENT:g} % grade's dip: IAE {got.iae_rpm_s[0]:.4g} rpm s, max "
+          f"{got.max_dev_rpm[0]:.4g} rpm measured; for {-grade_duty:.4g} duty predicted "
+          f"{pred.iae_rpm_s[0]:.4g}, {pred.max_dev_rpm[0]:.4g}")
     assert got.iae_rpm_s[0] == pytest.approx(pred.iae_rpm_s[0], rel=0.2)
     assert got.max_dev_rpm[0] == pytest.approx(pred.max_dev_rpm[0], rel=0.2)
 
