@@ -12,6 +12,7 @@ Prints the points as a table too.
 from __future__ import annotations
 
 import argparse
+import math
 
 import numpy as np
 
@@ -34,7 +35,8 @@ def problem(num, den, delay, max_ms, hill_weight) -> engine.Problem:
     plant = discrete.discretise(num, den, config.rate_hz)
     noise = engine.hall_noise_rpm(200.0, 23, 6, 20.0)
     return engine.Problem(plant, config, 210.0, HORIZON_S, "ride", from_rpm=200.0,
-                          limits=engine.Limits(max_ms=max_ms),
+                          # the weights' trade-off alone: no duty noise limit
+                          limits=engine.Limits(max_ms=max_ms, max_duty_noise=math.inf),
                           ride=engine.Ride(noise_rpm=noise, hill_weight=hill_weight))
 
 

@@ -24,6 +24,9 @@ noise std) are in every method's row of a file written by `host tune` since the 
 objective; older files lack them, and they are optional on read.  ``ms`` is "inf" where the
 loop is unstable; a hill figure is null where it was not computed (a paper step to a speed
 the loop cannot hold on the hill) or never reached (recovery), a duty noise where unbounded.
+``objective`` holds, beside the required fields, what `host tune` scored by: the step's start,
+the hill, the noise, the delays and the hard limits it chose under (``max_ms``,
+``min_gain_margin_db``, ``min_phase_margin_deg``, ``max_duty_noise``: numbers > 0 when present).
 """
 
 from __future__ import annotations
@@ -56,6 +59,7 @@ _INFINITE_OK = MARGIN_FIELDS + ("ms",)
 _INFINITIES = {"inf": math.inf, "-inf": -math.inf}
 _DUTY_FIELDS = ("duty_max_pct", "duty_slew_pct_per_s")
 _OBJECTIVE_FIELDS = ("name", "horizon_s", "setpoint_rpm", "units")
+_LIMIT_FIELDS = ("max_ms", "min_gain_margin_db", "min_phase_margin_deg", "max_duty_noise")
 SCHEDULE_BY = ("setpoint",)
 _POINT_FIELDS = ("rpm", "kp_q23", "ki_q23", "kd_q23")
 POINTS_MIN, POINTS_MAX = 2, 8
@@ -235,6 +239,9 @@ def _validate_objective(obj) -> None:
     for key in ("horizon_s", "setpoint_rpm"):
         if not _is_number(obj[key]) or obj[key] <= 0:
             raise HostError(f"objective {key} must be a finite number > 0")
+    for key in _LIMIT_FIELDS:  # optional: files from before a limit was recorded lack it
+        if key in obj and (not _is_number(obj[key]) or obj[key] <= 0):
+            raise HostError(f"objective {key} (a hard limit) must be a finite number > 0")
 
 
 def _validate_duty(doc) -> None:

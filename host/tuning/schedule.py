@@ -44,7 +44,7 @@ class Point:
 class Figures:
     """One gain set (or the schedule) at one operating point on one model: the step's ITAE
     (s^2 of e/r), the hill's IAE (rpm s), Ms, the duty noise (std) and whether every hard
-    limit holds (margins and Ms of the gains in force there; the step settles)."""
+    limit holds (margins, Ms and duty noise of the gains in force there; the step settles)."""
 
     itae: float
     hill_iae_rpm_s: float

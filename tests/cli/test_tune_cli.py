@@ -135,6 +135,8 @@ def test_improper_model_is_refused(monkeypatch, capsys):
     (lambda d: d.update(kp=0.5), "kp must equal"),
     (lambda d: d["methods"]["amigo-pi"].update(itae="a"), "itae"),
     (lambda d: d.pop("objective"), "objective"),
+    (lambda d: d["objective"].update(max_duty_noise=0), "objective max_duty_noise"),
+    (lambda d: d["objective"].update(max_ms="1.7"), "objective max_ms"),
     (lambda d: d.pop("duty_slew_pct_per_s"), "must both be integers"),
     (lambda d: d.update(duty_max_pct=0), "duty limit or slew"),
     (lambda d: d["methods"]["amigo-pi"].update(gain_margin_db="big"), '"inf" or "-inf"'),
