@@ -33,6 +33,8 @@ def ride(model: Model, hill_duty, noise_rpm, pole_pairs, hall_avg, edge_jitter_u
     """The hill and the measurement's noise (the hall estimator's at the operating point)."""
     if not (math.isfinite(hill_duty) and -0.5 <= hill_duty <= 0.5 and hill_duty != 0):
         raise HostError(f"--hill {hill_duty:g}: want a duty step, -0.5..0.5 and not 0")
+    if from_rpm is not None and not (math.isfinite(from_rpm) and 0 <= from_rpm < 2000):
+        raise HostError(f"--from-rpm {from_rpm:g} must be 0 <= rpm < 2000")
     if noise_rpm is not None:
         if not (math.isfinite(noise_rpm) and 0 <= noise_rpm <= 100):
             raise HostError(f"--noise-rpm {noise_rpm:g} must be 0..100 rpm")
@@ -74,6 +76,8 @@ def problem(model: Model, objective, setpoint_rpm, horizon_s, config, max_oversh
     if not (math.isfinite(horizon_s) and 0 < horizon_s <= 600):
         raise HostError("--horizon must be > 0 and at most 600 s")
     check_limits(max_ms, max_duty_noise)
+    if not (math.isfinite(max_overshoot) and max_overshoot >= 0):
+        raise HostError(f"--max-overshoot {max_overshoot:g} must be a finite percentage >= 0")
     if from_rpm is None:
         from_rpm = operating_rpm(model) if objective == "ride" else 0.0
     if setpoint_rpm is None:

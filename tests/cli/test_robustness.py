@@ -204,6 +204,35 @@ def test_sim_board_folder_in_use(tmp_path):
         lock.release()
 
 
+def number_options(command: str) -> list[str]:
+    """The longest name of every option of ``command`` that takes a float, from click's own
+    command table: a new one joins the walk below by itself."""
+    import click
+
+    from host.cli import cli
+
+    return sorted(max(p.opts, key=len) for p in cli.get_command(click.Context(cli), command).params
+                  if isinstance(p, click.Option) and isinstance(p.type, click.types.FloatParamType))
+
+
+def test_the_walk_sees_the_tune_limits():
+    assert {"--max-ms", "--max-duty-noise", "--max-overshoot"} <= set(number_options("tune"))
+
+
+@pytest.mark.parametrize("option", number_options("tune"))
+@pytest.mark.parametrize("value", ["nan", "inf", "-inf"])
+def test_tune_number_options_refuse_non_finite_values(tmp_path, option, value):
+    """Each float option of `host tune` (the hard limits --max-ms and --max-duty-noise among
+    them), given a non-finite value: one `host:` line naming the option, nothing written."""
+    model = tmp_path / "model.json"
+    modelfile.write_model(model, modelfile.Model((800.0,), (1.0, 2.0), 200.0, 0.5, 200.0,
+                                                 99.0, 99.0))
+    outs = outputs(tmp_path, "gains.json")
+    r = run("tune", str(model), "--method", "rules", "-o", str(outs[0]), option, value)
+    one_line_error(r, option.lstrip("-"))
+    unchanged(outs)
+
+
 # -- ports --------------------------------------------------------------------------------
 
 # command -> (extra arguments, output files it writes)
