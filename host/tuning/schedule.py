@@ -27,7 +27,6 @@ TOLERANCE = 0.05  # ... and nowhere more than 5 % worse on either
 FIGURES = ("itae", "hill_iae_rpm_s")  # what a rider feels of the speed held: step and hill
 _RPM_LSB = 1.0 / 16.0  # the speed's resolution (rpm_q4)
 NOISE_FLOOR = 0.005  # duty std: half a percent of duty is no difference
-_INFEASIBLE = 1e3  # the single search's cost of a speed where a hard limit is missed
 
 
 @dataclass(frozen=True)
@@ -96,10 +95,11 @@ def single_search(problems: Sequence[engine.Problem], own: Sequence[np.ndarray],
                   settings: firefly.Settings | None = None, seed: int | None = 0,
                   progress: Callable[[int, int], None] | None = None) -> np.ndarray:
     """The one gain set (kp, ki, kd) best over every speed's ride problem (as each speed was
-    tuned: its reference and penalties): the lowest sum over speeds of the cost relative to
-    that of the speed's ``own`` set, plus `_INFEASIBLE` for each speed where it misses a hard
-    limit (a set that meets them everywhere, if one is found, beats any that does not), among
-    the firefly's optimum over the union of the speeds' default bounds and the ``own`` sets."""
+    tuned: its reference and penalties): the fewest speeds where it misses a hard limit, then
+    the lowest sum over speeds of the cost relative to that of the speed's ``own`` set (a set
+    that meets them everywhere, if one is found, beats any that does not, however much its
+    sum), among the firefly's optimum over the union of the speeds' default bounds and the
+    ``own`` sets."""
     problems = list(problems)
     sets = np.vstack([np.atleast_2d(g) for g in own])
     if len(problems) != sets.shape[0] or not problems:
@@ -110,11 +110,17 @@ def single_search(problems: Sequence[engine.Problem], own: Sequence[np.ndarray],
         raise ValueError("a speed's own set has no finite ride cost")
 
     def cost(g: np.ndarray) -> np.ndarray:
+        """Speeds missed + the relative sum squashed into [0, 1): lexicographic, and the
+        search compares costs only, so the squashing changes no choice among equals."""
         total = np.zeros(np.atleast_2d(g).shape[0])
+        missed = np.zeros_like(total)
         for p, c in zip(problems, scale, strict=True):
             ev = engine.evaluate(p, g)
-            total += ev.cost / c + np.where(ev.feasible, 0.0, _INFEASIBLE)
-        return total
+            total += ev.cost / c
+            missed += ~ev.feasible
+        with np.errstate(invalid="ignore"):
+            squashed = np.where(np.isfinite(total), total / (1.0 + total), 1.0)
+        return missed + squashed
 
     bounds = [engine.default_bounds(p) for p in problems]
     union = firefly.Bounds.from_ranges(np.min([b.lower for b in bounds], axis=0),

@@ -1,4 +1,5 @@
-"""`host tune` on the emulated road's own model keeps the duty quiet: the duty noise limit.
+"""`host tune` on the emulated road's own model, and `host tune --schedule` on its survey as
+`host survey` identified it on the emulator, keep the duty quiet: the duty noise limit.
 
 The road (`hil_sim.motor.Motor.small_signal_tf`: DC gain ~330 rpm/duty, a ~6 s mechanical pole)
 is where every SIMC and AMIGO set chatters (duty noise std 0.19-0.34 at 150 rpm from the hall
@@ -58,15 +59,32 @@ def test_the_roads_ride_set_keeps_the_duty_under_the_limit(tmp_path, capsys):
     assert "reference_itae" not in obj and doc["method"] not in RULES
 
 
+# The road as `host survey` identified it on the emulator (`host sim --plant road --fresh --seed
+# 1 --speed 2`; `host survey PORT --speeds 100,175,250 --bit-ms 500 --seconds 64 --poles 2
+# --zeros 1`): (operating rpm, surveyed rpm, duty, num, den, dead time s) per speed.
+IDENTIFIED = (
+    (101.07684399282806, 100.0, 0.334757, (10.638902379786078, 7385.126567075472),
+     (1.0, 134.5915903525194, 20.890280645175615), 0.01),
+    (175.41615415690364, 175.0, 0.557776, (-21.184159004309524, 15977.651061529179),
+     (1.0, 291.0631867629901, 49.95018851348329), 0.005),
+    (248.13475789925891, 250.0, 0.794298, (-35.88369724124203, 32376.7615580705),
+     (1.0, 588.8884895102796, 112.08862025800406), 0.005),
+)
+
+
 def test_the_roads_schedule_keeps_the_duty_under_the_limit_at_every_speed(tmp_path):
-    """A survey of the road at 100, 175 and 250 rpm (`host survey`'s layout): the table's
-    points and the single set meet the limit at every speed and between; the hall noise grows
-    as rpm^2, so the single set is the one 250 rpm allows, and the table pays at 100 rpm."""
+    """The emulated road's survey: the table's points and the single set (what a board without
+    scheduling runs) meet the limit at every speed and between.  The hall noise grows as rpm^2,
+    so the single set is one that 250 rpm allows, slow at 100 rpm, and the table pays.  (Before
+    the limit the single set's duty noise reached 0.26 at 250 rpm; with a flat 1000 per missed
+    speed in the single search, 0.10: a slow set's reference penalty at 100 rpm cost more.)"""
     entries = []
-    for rpm in (100.0, 175.0, 250.0):
+    for op_rpm, rpm, duty, num, den, dead in IDENTIFIED:
         name = f"model_{rpm:g}rpm.json"
-        num, den = _road_model(tmp_path / name, rpm)
-        entries.append({"setpoint_rpm": rpm, "model": name, "dc_gain": num[0] / den[-1]})
+        doc = modelfile.to_dict(modelfile.Model(num, den, 200.0, duty, op_rpm, 99.0, 99.0))
+        doc["dead_time_s"] = dead
+        (tmp_path / name).write_text(json.dumps(doc))
+        entries.append({"setpoint_rpm": rpm, "model": name, "dc_gain": num[-1] / den[-1]})
     (tmp_path / "survey.json").write_text(json.dumps({"format": "ebike-tune-survey",
                                                       "version": 1, "speeds": entries}))
     r = run("tune", "--schedule", str(tmp_path / "survey.json"), "-o",
