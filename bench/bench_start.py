@@ -55,7 +55,9 @@ def run() -> dict:
             "python_pass": ["-c", "pass"],
             "help": ["-m", "host", "--help"],
             "status": ["-m", "host", "status", port],
-            "tune_zn": ["-m", "host", "tune", model, "--method", "zn", "-o", gains],
+            # ZN's sets chatter (duty noise 0.16-0.21 std): lifted, the limit lets one be chosen
+            "tune_zn": ["-m", "host", "tune", model, "--method", "zn", "--max-duty-noise", "0.5",
+                        "-o", gains],
         }
         _wall_s(commands["tune_zn"])  # the .pyc files, once
         times: dict[str, list[float]] = {name: [] for name in commands}

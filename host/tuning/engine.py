@@ -8,8 +8,8 @@ each violated constraint (see `Constraints`) and each missed hard limit (`Limits
 The ride objective (``"ride"``, `Ride`) scores what a rider feels, at the operating point:
 a small setpoint step (ITAE of e/r), a hill (a duty step at the plant's input: IAE of the
 speed), and the duty's noise from the speed measurement's (H2 gain of C/(1+L) times the
-estimator's noise), under hard limits on Ms, the margins and settling.  docs/tuning.md
-explains the weights.
+estimator's noise), under hard limits on Ms, the margins, the duty noise and settling.
+docs/tuning.md explains the weights and the limits.
 """
 
 from __future__ import annotations

@@ -39,7 +39,8 @@ def _tune_zn(tmp_path, tag: str, prelude: str) -> tuple[list[str], str, bytes]:
     model, gains = tmp_path / "model.json", tmp_path / f"gains-{tag}.json"
     modelfile.write_model(model, paper_model())
     code = (f"{prelude}\nfrom host.cli import main\n"
-            f"main(['tune', {str(model)!r}, '--method', 'zn', '-o', {str(gains)!r}])")
+            f"main(['tune', {str(model)!r}, '--method', 'zn', '--max-duty-noise', '0.5', '-o', "
+            f"{str(gains)!r}])")  # ZN's sets chatter (duty noise ~0.16): one chosen all the same
     probe = (f"import sys\n{code}\n"
              f"print(sorted({{m.split('.')[0] for m in sys.modules}} & set({HEAVY!r})))")
     out = subprocess.run([sys.executable, "-c", probe], cwd=ROOT, capture_output=True,
