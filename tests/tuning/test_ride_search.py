@@ -12,6 +12,11 @@ from bench import bench_tune
 from host.tuning import choice, engine, firefly
 
 
+def _without_noise_limit(problem):
+    return dataclasses.replace(problem, limits=dataclasses.replace(
+        problem.limits, max_duty_noise=math.inf))
+
+
 def test_every_swarm_starts_from_the_given_sets_and_the_rest_is_random():
     bounds = firefly.Bounds.from_ranges([0.0, 0.0], [1.0, 1.0])
     first = []
@@ -57,9 +62,7 @@ def test_the_ride_search_lands_in_the_best_basin_from_every_seed():
     default limit, which leaves of it a needle between the Ms limit and the noise limit
     (docs/tuning.md, "The duty's noise: a hard limit"); this is the search's test on the
     basins the Ms limit walls apart."""
-    problem = bench_tune.ride_problem(bench_tune.TUNING_PLANTS["dead2"])
-    problem = dataclasses.replace(problem, limits=dataclasses.replace(
-        problem.limits, max_duty_noise=math.inf))
+    problem = _without_noise_limit(bench_tune.ride_problem(bench_tune.TUNING_PLANTS["dead2"]))
     found = [engine.search(problem, seed=s).result for s in [*range(6), 1009]]
     costs = np.array([r.cost for r in found])
     assert costs.max() <= 1.01 * costs.min(), costs
@@ -71,8 +74,11 @@ def test_a_widened_ride_search_continues_from_its_best_instead_of_searching_agai
     Ku: the derivative's lead lets kp pass it); the search widens kp's bound and continues from
     its best (`engine.continued_settings`: a fifth of a search's evaluations), where it used to
     search the wider box again from scratch (twice the evaluations and the time), and ends
-    within 0.5 % of such a second search."""
-    problem = bench_tune.ride_problem(bench_tune.TUNING_PLANTS["reson2"])
+    within 0.5 % of such a second search.
+
+    The duty noise limit lifted: under the default limit reson2's best sits inside the
+    default bounds (the limit caps kp first), and this is the test of the widening."""
+    problem = _without_noise_limit(bench_tune.ride_problem(bench_tune.TUNING_PLANTS["reson2"]))
     settings = engine.search_settings(problem)
     for seed in (2000, 2001):
         found = engine.search(problem, seed=seed)
@@ -103,7 +109,8 @@ def test_the_bench_compares_the_ride_search_with_scipy_de_on_the_same_cost():
 def test_host_tune_json_is_the_same_for_a_seed_through_a_widened_search(monkeypatch, tmp_path,
                                                                          capsys):
     """`host tune MODEL --json` on reson2 (whose search widens kp's bound and continues): the
-    same document for the same seed, and the widening recorded in it."""
+    same document for the same seed, and the widening recorded in it (the duty noise limit
+    lifted: under the default one the search does not widen)."""
     from host.cli import main
     from host.cli import tune as cmd_tune
 
@@ -111,7 +118,8 @@ def test_host_tune_json_is_the_same_for_a_seed_through_a_widened_search(monkeypa
                         lambda path: bench_tune.ride_model(bench_tune.TUNING_PLANTS["reson2"]))
     docs = []
     for _ in range(2):
-        assert main(["tune", str(tmp_path / "model.json"), "--seed", "7", "--json"]) == 0
+        assert main(["tune", str(tmp_path / "model.json"), "--seed", "7", "--json",
+                     "--max-duty-noise", "1"]) == 0
         docs.append(capsys.readouterr().out)
     assert docs[0] == docs[1]
     assert "kp upper" in json.loads(docs[0])["objective"]["widened_bounds"]
