@@ -11,8 +11,11 @@ Faults, each off by default:
   states 0b000 or 0b111 appear).
 * ``glitch_hz``/``glitch_us``: spurious pulses, a Poisson process of ``glitch_hz`` per second,
   each toggling a random sensor for ``glitch_us``.
-* ``jitter_us``: each time stamp is late by a uniform random 0..jitter_us (IRQ latency; never
-  early, stamps stay in order).  A stamp pushed past the end of a period is delivered in the next.
+* ``jitter_us``: the standard deviation of each time stamp's latency (IRQ latency; never
+  early, stamps stay in order): late by a uniform random 0..sqrt(12) jitter_us, whose std is
+  jitter_us.  The same meaning as the tuner's ``--edge-jitter-us``
+  (`host.tuning.engine.hall_noise_rpm`), so a plant jittered by J is what a tuning for J
+  expects.  A stamp pushed past the end of a period is delivered in the next.
 
 Time stamps are integer microseconds, the reading of a free-running 1 us counter (floor).
 """
@@ -26,6 +29,7 @@ import random
 from firmware.hall import FORWARD_SEQUENCE
 
 TWO_PI = 2.0 * math.pi
+JITTER_RANGE_PER_STD = math.sqrt(12.0)  # a uniform latency 0..R has std R / sqrt(12)
 _SECTOR_RAD = TWO_PI / 6
 
 
@@ -49,7 +53,7 @@ class HallSensors:
     dead_sensor : int or None
         Index (bit) of a stuck sensor; ``dead_level`` (0 or 1) is what it reads.
     jitter_us : float
-        Maximum time-stamp latency, us.
+        Standard deviation of the time-stamp latency, us (uniform over 0..sqrt(12) jitter_us).
     glitch_hz, glitch_us : float
         Mean glitch rate (1/s) and glitch width (us).
     seed : int
@@ -60,8 +64,9 @@ class HallSensors:
                  jitter_us=0.0, glitch_hz=0.0, glitch_us=2.0, seed=0):
         if len(offsets_deg) != 3:
             raise ValueError("offsets_deg needs one offset per sensor (3)")
-        if jitter_us < 0 or glitch_hz < 0 or glitch_us <= 0:
-            raise ValueError("jitter_us and glitch_hz must be >= 0, glitch_us > 0")
+        if not (0 <= jitter_us < math.inf and glitch_hz >= 0 and glitch_us > 0):
+            raise ValueError("jitter_us and glitch_hz must be >= 0 (jitter_us finite), "
+                             "glitch_us > 0")
         self._rng = random.Random(seed)
         self._build_table(offsets_deg)
         self.jitter_us = float(jitter_us)
@@ -241,8 +246,9 @@ class HallSensors:
         if state == self._obs:
             return
         self._obs = state
-        stamp = math.floor(t_us + self._rng.random() * self.jitter_us) if self.jitter_us \
-            else math.floor(t_us)
+        if self.jitter_us:  # no draw without jitter: the glitches' sequence stays the seed's
+            t_us += self._rng.random() * JITTER_RANGE_PER_STD * self.jitter_us
+        stamp = math.floor(t_us)
         stamp = max(stamp, self._last_stamp_us)
         self._last_stamp_us = stamp
         (out if stamp <= t_end_us else self._late).append((stamp, state))

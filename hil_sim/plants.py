@@ -38,6 +38,9 @@ _MAX_SEGMENTS = 10_000
 
 HALL_OPTIONS = ("offsets_deg", "dead_sensor", "dead_level", "jitter_us", "glitch_hz",
                 "glitch_us")
+# the hall options that are one number and a property of every board's sensing, so a run sets
+# them like the physics (`parse_options`: ``host sim --set jitter_us=20``, a std in us)
+SET_HALL_OPTIONS = {"jitter_us": float}
 
 
 class Plant(Protocol):
@@ -195,9 +198,10 @@ def physical_options(name):
 
 
 def parse_options(name, assignments):
-    """``["r_ohm=0.3", "synchronous=false", ...]`` -> typed options for `make_plant`
-    (ValueError, one line, for an unknown name or a value of the wrong kind)."""
-    types = physical_options(name)
+    """``["r_ohm=0.3", "synchronous=false", "jitter_us=20", ...]`` -> typed options for
+    `make_plant`: the plant's physics and `SET_HALL_OPTIONS` (ValueError, one line, for an
+    unknown name or a value of the wrong kind)."""
+    types = {**physical_options(name), **SET_HALL_OPTIONS}
     options = {}
     for text in assignments:
         key, sep, value = text.partition("=")

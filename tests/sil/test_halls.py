@@ -2,6 +2,7 @@
 
 import math
 
+import numpy as np
 import pytest
 
 from firmware.fixedpoint import RPM_ONE
@@ -69,7 +70,18 @@ def test_jitter_delays_stamps_within_the_bound_and_keeps_order():
     late = _edges(HallSensors(jitter_us=20.0, seed=2), seconds=0.5)
     assert [s for _, s in late] == [s for _, s in clean]
     delays = [b[0] - a[0] for a, b in zip(clean, late, strict=True)]
-    assert min(delays) >= 0 and max(delays) <= 20 and max(delays) >= 15
+    top = 20.0 * 12 ** 0.5  # jitter_us is the latency's std: uniform 0..sqrt(12) x 20 us
+    assert min(delays) >= 0 and max(delays) <= top + 1 and max(delays) >= 0.9 * top
+
+
+def test_jitter_us_is_the_std_of_a_stamp_the_tuner_means():
+    # the tuner's --edge-jitter-us is a std per stamp (host.tuning.engine.hall_noise_rpm):
+    # the emulator's jitter_us is the same figure, so the stamps' delays have that std
+    clean = _edges(HallSensors(), seconds=2.0)
+    late = _edges(HallSensors(jitter_us=20.0, seed=3), seconds=2.0)
+    delays = np.array([b[0] - a[0] for a, b in zip(clean, late, strict=True)], float)
+    assert delays.size > 500
+    assert np.std(delays) == pytest.approx(20.0, rel=0.08), np.std(delays)
     assert [t for t, _ in late] == sorted(t for t, _ in late)
 
 

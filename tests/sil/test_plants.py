@@ -47,6 +47,9 @@ def test_parameters_from_text_are_typed_checked_and_change_the_physics():
     assert opts == {"v_bus_v": 18.0, "synchronous": False, "pole_pairs": 20,
                     "grade_percent": -2.5}
     assert parse_options("paper", ["pole_pairs=4"]) == {"pole_pairs": 4}
+    # the hall stamps' jitter (a std, us) is set like the physics, on every plant
+    assert parse_options("paper", ["jitter_us=20"]) == {"jitter_us": 20.0}
+    assert make_plant("bench", **parse_options("bench", ["jitter_us=20"])).halls.jitter_us == 20
     for name, text, words in (("bench", "grade_percent=1", "no parameter 'grade_percent'"),
                               ("bench", "r_ohm", "not NAME=VALUE"),
                               ("bench", "r_ohm=low", "takes a number"),
