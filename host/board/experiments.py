@@ -389,15 +389,15 @@ def step_figures(run: RunLog, rpm: float, rate_hz: int, from_rpm: float = 0.0) -
 
 
 def start_step(lnk: linkmod.Link, info: linkmod.BoardInfo, from_rpm: float, settle_s: float,
-           steady_rpm: float, timeout_s: float | None) -> None:
+           steady_rpm: float, timeout_s: float | None) -> settle.Steady:
     """Standstill, or the loop steady at ``from_rpm``: inside the band, the mean within
-    ``steady_rpm`` of it and not drifting."""
+    ``steady_rpm`` of it and not drifting; the window that said so (its means, duty noise)."""
     settle.set_setpoint(lnk, from_rpm)
     if from_rpm == 0:
-        settle.wait_steady(lnk, info, "the motor did not come to a standstill", settle_s,
-                           STANDSTILL_BAND_RPM, timeout_s or STANDSTILL_TIMEOUT_S, near_rpm=0)
-        return
+        return settle.wait_steady(lnk, info, "the motor did not come to a standstill",
+                                  settle_s, STANDSTILL_BAND_RPM,
+                                  timeout_s or STANDSTILL_TIMEOUT_S, near_rpm=0)
     band = max(STEADY_BAND_RPM, 0.01 * from_rpm)
-    settle.wait_steady(lnk, info, f"the speed did not settle at {from_rpm:g} rpm", settle_s,
-                       band, timeout_s or STEADY_TIMEOUT_S, near_rpm=from_rpm,
-                       near_tol_rpm=steady_rpm, drift_rpm=steady_rpm)
+    return settle.wait_steady(lnk, info, f"the speed did not settle at {from_rpm:g} rpm",
+                              settle_s, band, timeout_s or STEADY_TIMEOUT_S, near_rpm=from_rpm,
+                              near_tol_rpm=steady_rpm, drift_rpm=steady_rpm)

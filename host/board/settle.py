@@ -27,10 +27,16 @@ from host.errors import HostError
 STEADY = "steady"
 NOISE_SIGMAS = 3.0  # the tolerance is at least this many standard errors of the mean
 NOISE_CORRELATION = 10  # rows: 50 ms at 200 Hz, the hall estimator's and loop's memory
+# the band is at least this many times the speed's row-to-row noise: a window of a few hundred
+# rows of white noise spans ~6 of its standard deviations (a 20 us edge jitter is 0.43 rpm at
+# 200 rpm, 2.6 rpm of span: more than the 2 rpm band), while a ramp or a slow swing, whose
+# successive rows differ little, is not widened
+BAND_SIGMAS = 8.0
 
 
 class Steady:
-    """Watch: 'steady' once, over ``window_s`` of board time, max - min of rpm <= ``band_rpm``.
+    """Watch: 'steady' once, over ``window_s`` of board time, max - min of rpm <= ``band_rpm``
+    (widened to ``BAND_SIGMAS`` times the speed's row-to-row noise, `row_noise_rpm`).
 
     With ``near_rpm`` the window's mean must also be within ``near_tol_rpm`` of it (default
     ``band_rpm``; standstill: ``near_rpm=0``); with ``drift_rpm`` the means of the window's
@@ -38,7 +44,9 @@ class Steady:
     widened to the window's own noise, ``NOISE_SIGMAS`` standard errors of the mean (of the
     difference, for the drift; samples ``NOISE_CORRELATION`` rows apart taken as independent),
     so a noisy speed or a limit cycle settles at what its noise lets one tell.  Afterwards
-    ``rpm`` and ``duty`` hold the window's means; until then ``status`` says what the last
+    ``rpm`` and ``duty`` hold the window's means and ``duty_noise`` the duty's standard
+    deviation about its straight-line fit over the window (the loop's own noise, the
+    last of a slow creep left out: `duty_noise`); until then ``status`` says what the last
     full window missed.
     """
 
@@ -48,7 +56,7 @@ class Steady:
         self.near_tol_rpm = band_rpm if near_tol_rpm is None else near_tol_rpm
         self.drift_rpm = drift_rpm
         self.rows: deque[tuple[float, float, float]] = deque()
-        self.rpm = self.duty = float("nan")
+        self.rpm = self.duty = self.duty_noise = float("nan")
         self.status = "no full window yet"
 
     def __call__(self, row: Row) -> str | None:
@@ -59,8 +67,9 @@ class Steady:
             return None
         rpms = [r[1] for r in self.rows]
         spread = max(rpms) - min(rpms)
-        if spread > self.band_rpm:
-            self.status = f"the speed spans {spread:.3g} rpm, band {self.band_rpm:.3g}"
+        band = max(self.band_rpm, BAND_SIGMAS * row_noise_rpm(rpms))
+        if spread > band:
+            self.status = f"the speed spans {spread:.3g} rpm, band {band:.3g}"
             return None
         n = len(rpms)
         mean = sum(rpms) / n
@@ -82,7 +91,30 @@ class Steady:
                 return None
         self.rpm = mean
         self.duty = sum(r[2] for r in self.rows) / n
+        self.duty_noise = duty_noise([r[0] for r in self.rows], [r[2] for r in self.rows])
         return STEADY
+
+
+def row_noise_rpm(rpms: list[float]) -> float:
+    """The noise's std from successive rows, ``rms(diff) / sqrt(2)``: white noise's own std,
+    and next to nothing for a ramp or a slow swing."""
+    if len(rpms) < 2:
+        return 0.0
+    total = sum((b - a) ** 2 for a, b in zip(rpms, rpms[1:], strict=False))
+    return math.sqrt(total / (2 * (len(rpms) - 1)))
+
+
+def duty_noise(t_s: list[float], duty: list[float]) -> float:
+    """The duty's standard deviation about its least-squares straight line in time (what the
+    tuner's duty noise predicts: the loop's response to the speed measurement's noise)."""
+    n = len(t_s)
+    if n < 3:
+        return float("nan")
+    t_mean, d_mean = sum(t_s) / n, sum(duty) / n
+    stt = sum((t - t_mean) ** 2 for t in t_s)
+    slope = sum((t - t_mean) * (d - d_mean) for t, d in zip(t_s, duty, strict=True)) / stt
+    rss = sum((d - d_mean - slope * (t - t_mean)) ** 2 for t, d in zip(t_s, duty, strict=True))
+    return math.sqrt(rss / (n - 2))
 
 
 def wait_steady(lnk: linkmod.Link, info: linkmod.BoardInfo, what: str, window_s: float,

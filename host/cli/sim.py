@@ -24,7 +24,8 @@ _POLL_S = 0.1
 @click.option("--set", "params", multiple=True, metavar="NAME=VALUE",
               help="A motor or road parameter of the plant (repeatable), e.g. --set r_ohm=0.3 "
                    "--set grade_percent=4: the fields of hil_sim.motor.MotorParams (bench, road) "
-                   "and RoadLoad (road), pole_pairs (paper); docs/emulator.md has their sources.")
+                   "and RoadLoad (road), pole_pairs (paper); jitter_us (any: the hall stamps' "
+                   "jitter, a std in us); docs/emulator.md has their sources.")
 @click.option("--realtime", is_flag=True,
               help="Pace at exactly 1x the wall clock and warn when the emulator falls behind.")
 @click.option("--speed", type=click.FloatRange(0.01, 100.0), default=1.0, show_default=True,

@@ -17,6 +17,14 @@ uncontrolled drop K |DUTY| (K: the model's DC gain, or R0 over the duty that hel
 load's first control period is where the logged duty leaves the loop's own output (P + I + D of
 the extended telemetry) by half the load.  ``--model`` adds the tuner's prediction for the
 board's gains and loop beside each figure (both kinds of step).
+
+From R0 (both kinds) also the duty noise: the duty's standard deviation about its straight
+line over the steady window at R0 (``--settle-s``, 1 s at least by default: at 200 Hz some 200
+samples whose correlation lasts a few control periods, so the std is known to ~10 %; the line
+takes out the loop's last slow creep), beside, with ``--model``, the tuner's figure for the
+board's gains (`host.tuning.plant.predict_step`): the hall estimator's speed noise at R0 (the
+options `host tune` takes: ``--pole-pairs`` and ``--hall-avg``, by default the board's own,
+``--edge-jitter-us``, or ``--noise-rpm``) times the H2 gain of C/(1 + L).
 """
 
 from __future__ import annotations
@@ -35,6 +43,7 @@ from host.errors import HostError
 from host.files.runlog import read_run
 
 RPM_MAX = RPM_MAX_Q4 / RPM_ONE
+NOISE_FIGURE = ("duty_noise", "duty noise (std at R0 over {:g} s)", "1")
 
 
 def _print_table(port: str, figures: dict) -> None:
@@ -59,6 +68,12 @@ def _print_table(port: str, figures: dict) -> None:
         if predicted:
             texts.append(_text(predicted[key]) if key in predicted else "")
         click.echo(f"  {label:40s} " + " ".join(f"{t:>12s}" for t in texts) + f" {unit}")
+    key, label, unit = NOISE_FIGURE
+    if key in figures:
+        texts = [_text(figures[key])] + ([_text(predicted[key]) if key in predicted else ""]
+                                         if predicted else [])
+        click.echo(f"  {label.format(figures['duty_noise_window_s']):40s} "
+                   + " ".join(f"{t:>12s}" for t in texts) + f" {unit}")
     if figures["lost_frames"]:
         click.echo(f"  ({figures['lost_frames']} lost frames interpolated)")
 
@@ -82,6 +97,17 @@ def _text(value: float) -> str:
 @click.option("--accel-limit-rpm-per-s", "accel_limit", type=float, default=None,
               help="With --model: the power stage's current limit as the motor's acceleration "
                    "at it (host tune's option of the same name).")
+@click.option("--noise-rpm", type=float, default=None,
+              help="With --model: the speed measurement's noise std (rpm) the duty noise is "
+                   "predicted from (default: the hall estimator's at --from-rpm, from "
+                   "--pole-pairs, --hall-avg and --edge-jitter-us).")
+@click.option("--pole-pairs", type=int, default=None,
+              help="With --model: the motor's pole pairs (default: the board's).")
+@click.option("--hall-avg", type=int, default=None,
+              help="With --model: edges the hall estimator averages (default: the board's).")
+@click.option("--edge-jitter-us", type=float, default=None,
+              help="With --model: a hall edge's time-stamp jitter, its std in us (default: "
+                   "host tune's, 20).")
 @click.option("--seconds", type=click.FloatRange(0, 600, min_open=True), default=8.0,
               show_default=True, help="Board time recorded after the step.")
 @click.option("--settle-s", type=click.FloatRange(0.05, 60), default=None,
@@ -103,18 +129,27 @@ def _text(value: float) -> str:
 @click.option("--json", "as_json", is_flag=True, help="Print the figures as JSON on stdout.")
 @click.option("--baud", default=115200, show_default=True, help="Line rate (ignored by USB CDC).")
 def command(port: str, rpm: float | None, from_rpm: float, hill_duty: float | None,
-            model_path: str | None, accel_limit: float | None, seconds: float,
-            settle_s: float | None, steady_rpm: float | None, settle_timeout_s: float | None,
-            output: str, plot_path: str | None, as_json: bool, baud: int) -> None:
+            model_path: str | None, accel_limit: float | None, noise_rpm: float | None,
+            pole_pairs: int | None, hall_avg: int | None, edge_jitter_us: float | None,
+            seconds: float, settle_s: float | None, steady_rpm: float | None,
+            settle_timeout_s: float | None, output: str, plot_path: str | None, as_json: bool,
+            baud: int) -> None:
     """Step the speed setpoint from standstill (or --from-rpm) to --rpm on the board at PORT
     and measure it; or, with --hill, load the loop held at --from-rpm with a duty step.
 
     Prints rise time, settling time, overshoot, steady-state error, ITAE and IAE (normalised by
-    the step, over the recorded horizon), or the hill's IAE, max deviation and recovery; the
-    setpoint is 0 again afterwards.
+    the step, over the recorded horizon), or the hill's IAE, max deviation and recovery; from
+    --from-rpm also the duty noise held there; the setpoint is 0 again afterwards.
     """
     from_rpm = round(from_rpm * RPM_ONE) / RPM_ONE  # the setpoint the board holds
     _check_kind(rpm, from_rpm, hill_duty)
+    hall = {"--noise-rpm": noise_rpm, "--pole-pairs": pole_pairs, "--hall-avg": hall_avg,
+            "--edge-jitter-us": edge_jitter_us}
+    given = [k for k, v in hall.items() if v is not None]
+    if given and model_path is None:
+        raise HostError(f"{', '.join(given)} set the duty noise's prediction: give --model")
+    if noise_rpm is not None and len(given) > 1:
+        raise HostError(f"--noise-rpm gives the noise: it takes no {', '.join(given[1:])}")
     model = None
     if model_path is not None:
         from host.cli.tune import load_model
@@ -138,6 +173,14 @@ def command(port: str, rpm: float | None, from_rpm: float, hill_duty: float | No
         if rpm is not None:
             motion.check_setpoint(rpm, config)
         motion.check_setpoint(from_rpm, config, "--from-rpm")
+        sigma_rpm = None  # the speed measurement's noise the duty noise is predicted from
+        if model is not None and from_rpm > 0:
+            from host.tuning import plant
+
+            sigma_rpm = plant.measurement_noise_rpm(
+                model, noise_rpm, config["pole_pairs"] if pole_pairs is None else pole_pairs,
+                config["hall_n_avg"] if hall_avg is None else hall_avg,
+                plant.EDGE_JITTER_US if edge_jitter_us is None else edge_jitter_us, from_rpm)
         q23 = tuple(lnk.request(protocol.T_GET_GAINS))  # the gains the prediction is of
         running = table.read(lnk)  # under a gain table: those of its entry for the step's
         if running is not None:  # setpoint (the hill's: the speed held)
@@ -151,7 +194,8 @@ def command(port: str, rpm: float | None, from_rpm: float, hill_duty: float | No
             watch = experiments.HillWatch(lnk, hill_duty, seconds)
         failed: BaseException | None = None
         try:
-            experiments.start_step(lnk, info, from_rpm, settle_s, steady_rpm, settle_timeout_s)
+            held = experiments.start_step(lnk, info, from_rpm, settle_s, steady_rpm,
+                                          settle_timeout_s)
             summary, code = capture.record(
                 lnk, info, output, None, extended=hill_duty is not None,
                 extra_meta={**meta, "step_from_rpm": from_rpm, "step_seconds": seconds},
@@ -179,7 +223,7 @@ def command(port: str, rpm: float | None, from_rpm: float, hill_duty: float | No
         horizon_s = round(seconds * info.rate_hz) / info.rate_hz
         try:
             predicted, dc_gain = plant.predict_step(model, config, q23, from_rpm, horizon_s,
-                                                    rpm, hill_duty, accel_limit)
+                                                    rpm, hill_duty, accel_limit, sigma_rpm)
         except ValueError as exc:
             raise HostError(f"cannot predict the step on {model_path}: {exc}") from exc
     if hill_duty is None:
@@ -190,8 +234,14 @@ def command(port: str, rpm: float | None, from_rpm: float, hill_duty: float | No
         figures = experiments.hill_figures(run, from_rpm, hill_duty, info.rate_hz, dc_gain)
         title = f"hill {hill_duty:g} duty at {from_rpm:g} rpm ({port})"
         names = experiments.HILL_FIGURES
+    if from_rpm > 0:  # the loop held R0 steady: its duty's noise there
+        figures["duty_noise"] = held.duty_noise
+        figures["duty_noise_window_s"] = settle_s
     if predicted is not None:
-        figures["predicted"] = {k: predicted[k] for k in names if k in predicted}
+        figures["predicted"] = {k: predicted[k] for k in (*names, "duty_noise")
+                                if k in predicted}
+        if sigma_rpm is not None:
+            figures["predicted"]["noise_rpm"] = sigma_rpm
     if plot_path:
         plots.step_run(plot_path, run, title)
     if as_json:

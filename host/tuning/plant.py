@@ -13,6 +13,7 @@ from host.errors import HostError
 from host.tuning import discrete, engine, limits, operating
 
 RIDE_STEP = 0.05  # the ride's small step: 5 % of the operating point's speed
+EDGE_JITTER_US = 20.0  # a hall stamp's latency std by default: an MCU's IRQ and us clock
 
 
 @dataclass(frozen=True)
@@ -33,17 +34,25 @@ def ride(model: Model, hill_duty, noise_rpm, pole_pairs, hall_avg, edge_jitter_u
     """The hill and the measurement's noise (the hall estimator's at the operating point)."""
     if not (math.isfinite(hill_duty) and -0.5 <= hill_duty <= 0.5 and hill_duty != 0):
         raise HostError(f"--hill {hill_duty:g}: want a duty step, -0.5..0.5 and not 0")
+    return engine.Ride(hill_duty=hill_duty, noise_rpm=measurement_noise_rpm(
+        model, noise_rpm, pole_pairs, hall_avg, edge_jitter_us, from_rpm))
+
+
+def measurement_noise_rpm(model: Model, noise_rpm, pole_pairs, hall_avg, edge_jitter_us,
+                          from_rpm) -> float:
+    """The speed measurement's noise std (rpm): ``--noise-rpm`` if given, else the hall
+    estimator's (`engine.hall_noise_rpm`) at ``from_rpm`` (None or 0: the model's operating
+    point); HostError naming the option out of range."""
     if noise_rpm is not None:
         if not (math.isfinite(noise_rpm) and 0 <= noise_rpm <= 100):
             raise HostError(f"--noise-rpm {noise_rpm:g} must be 0..100 rpm")
-        return engine.Ride(hill_duty=hill_duty, noise_rpm=noise_rpm)
+        return noise_rpm
     rpm = operating_rpm(model) if from_rpm in (None, 0) else from_rpm
     if not (1 <= pole_pairs <= 100 and 1 <= hall_avg <= 48 and math.isfinite(edge_jitter_us)
             and 0 <= edge_jitter_us <= 10_000):
         raise HostError("--pole-pairs must be 1..100, --hall-avg 1..48, --edge-jitter-us "
                         "0..10000")
-    noise = engine.hall_noise_rpm(max(rpm, 1.0), pole_pairs, hall_avg, edge_jitter_us)
-    return engine.Ride(hill_duty=hill_duty, noise_rpm=noise)
+    return engine.hall_noise_rpm(max(rpm, 1.0), pole_pairs, hall_avg, edge_jitter_us)
 
 
 def operating_rpm(model: Model) -> float:
@@ -104,12 +113,15 @@ def problem(model: Model, objective, setpoint_rpm, horizon_s, config, max_oversh
 
 def predict_step(model: Model, config: dict, q23: tuple[int, int, int], from_rpm: float,
                  horizon_s: float, rpm: float | None = None, hill_duty: float | None = None,
-                 accel_limit: float | None = None) -> tuple[dict, float]:
+                 accel_limit: float | None = None,
+                 noise_rpm: float | None = None) -> tuple[dict, float]:
     """(figures, the model's DC gain) the tuner predicts for a board's gains ``q23`` on its
     loop (``config``: the board's `host.board.motion.board_config`) and ``model``, the dead
     time included: the setpoint step ``from_rpm`` -> ``rpm``, or the hill ``hill_duty`` at
     ``from_rpm``, over ``horizon_s``; with the power stage's current limit ``accel_limit``
-    (rpm/s, `host.tuning.closedloop.current_headroom_duty`) when given.  ValueError if the
+    (rpm/s, `host.tuning.closedloop.current_headroom_duty`) when given; with the speed
+    measurement's noise ``noise_rpm`` (std, rpm) also ``duty_noise``, the duty's std it
+    causes (the tuner's figure, `host.tuning.discrete.duty_noise_gain`).  ValueError if the
     loop cannot be simulated there."""
     from host.tuning import loopconfig
 
@@ -122,15 +134,29 @@ def predict_step(model: Model, config: dict, q23: tuple[int, int, int], from_rpm
     plant = discrete.with_input_delay(discrete.discretise(model.num, model.den, rate),
                                       int(round(model.dead_time_s * rate)))
     k = operating.dc_gain(plant)
+    noise = {} if noise_rpm is None else {"duty_noise": _duty_noise(plant, loop, gains,
+                                                                      noise_rpm)}
     if hill_duty is None:
         step = engine.Problem(plant, loop, rpm, horizon_s, from_rpm=from_rpm,
                               accel_limit_rpm_per_s=accel_limit)
         row = engine.evaluate(step, gains).metrics.row(0)
         row["steady_state_error_rpm"] = row["steady_state_error"] * (rpm - from_rpm)
-        return row, k
+        return {**row, **noise}, k
     hill = engine.Problem(plant, loop, from_rpm, horizon_s, from_rpm=from_rpm,
                           ride=engine.Ride(hill_duty=hill_duty),
                           accel_limit_rpm_per_s=accel_limit)
     m, _ = engine.hill(hill, gains)
     return ({"hill_iae_rpm_s": float(m.iae_rpm_s[0]), "hill_max_dev_rpm": float(m.max_dev_rpm[0]),
-             "hill_recovery_s": float(m.recovery_s[0])}, k)
+             "hill_recovery_s": float(m.recovery_s[0]), **noise}, k)
+
+
+def _duty_noise(plant: discrete.DiscretePlant, loop, gains: np.ndarray,
+                noise_rpm: float) -> float:
+    """The duty's std from white measurement noise of ``noise_rpm`` on the board's loop, as
+    `engine.evaluate` scores it (inf: the loop is unstable)."""
+    from host.tuning import loopconfig
+
+    q = engine.quantise(gains)
+    sg = loopconfig.swarm_gains(q[:, 0], q[:, 1], q[:, 2], loop)
+    gain = float(discrete.duty_noise_gain(plant, sg.controller_tf(), loop.delay_samples)[0])
+    return noise_rpm * gain if math.isfinite(gain) else math.inf

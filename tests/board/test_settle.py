@@ -13,8 +13,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 
-from host.board.settle import STEADY, Steady
+from host.board.settle import STEADY, Steady, duty_noise
 from host.board.telemetry import Row
 
 RATE_HZ = 200
@@ -74,3 +75,34 @@ def test_a_drift_through_the_setpoint_is_not_steady():
     assert any(s.startswith("the mean moves +0.2") for s in statuses)
     loose = Steady(1.0, 2.0, near_rpm=200.0, near_tol_rpm=1.0)
     assert _steady_at(loose, ramp, 10) is not None  # what the band alone accepts
+
+
+def test_a_noisy_speed_widens_the_band_a_ramp_does_not():
+    # a 20 us hall edge jitter at 200 rpm (23 pole pairs, 6 edges averaged) is 0.43 rpm of
+    # noise: 2 s of it span ~2.6 rpm, more than the 2 rpm band at 200 rpm
+    noise = np.random.default_rng(4).normal(0.0, 0.434, 20 * RATE_HZ)
+    watch = Steady(2.0, 2.0, near_rpm=200.0, near_tol_rpm=0.2, drift_rpm=0.2)
+    t = _steady_at(watch, lambda t: 200.0 + noise[round(t * RATE_HZ)], 20)
+    assert t is not None and t < 2.1, watch.status  # the first full window
+
+    def ramp(t: float) -> float:  # 1.5 rpm/s: 3 rpm over the window, row steps of 1/16 rpm
+        return 195.0 + 1.5 * t
+
+    watch = Steady(2.0, 2.0, near_rpm=200.0, near_tol_rpm=5.0)
+    assert _steady_at(watch, ramp, 6.6) is None and "band 2 " in watch.status + " "
+
+
+def test_the_duty_noise_is_the_std_about_the_windows_line():
+    rng = np.random.default_rng(5)
+    t = np.arange(400) / RATE_HZ
+    noise = rng.normal(0.0, 0.01, t.size)
+    creep = 0.5 + 0.02 * t  # the integrator's last creep: not noise
+    assert duty_noise(list(t), list(creep + noise)) == pytest.approx(np.std(noise), rel=0.01)
+    assert duty_noise(list(t), list(creep)) == pytest.approx(0.0, abs=1e-9)
+    watch = Steady(2.0, 2.0, near_rpm=200.0)
+    for k in range(t.size + 1):
+        row = Row(k / RATE_HZ, k, 200.0, 200.0, float(creep[k % t.size] + noise[k % t.size]),
+                  0.0, 0.0, 0.0, 0, 0)
+        if watch(row) == STEADY:
+            break
+    assert watch.duty_noise == pytest.approx(0.01, rel=0.1)

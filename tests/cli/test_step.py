@@ -10,6 +10,9 @@ from __future__ import annotations
 import json
 import math
 
+import numpy as np
+import pytest
+
 from firmware import protocol as p
 from host.files.runlog import read_run
 from tests.hosttools import host, one_line_error, run
@@ -198,3 +201,74 @@ def test_a_failed_step_that_cannot_rest_the_motor_reports_both(tmp_path, monkeyp
         r = run("step", peer.path, "--rpm", "100", "-o", str(tmp_path / "s.csv"))
     one_line_error(r, "did not come to a standstill", "and then could not put the motor back to "
                    "rest (set_setpoint:", "does not answer set_setpoint", "cut the power")
+
+
+def _first_order_model(path) -> str:
+    """The peer's closed-loop plant as host tune would see a motor: 400 rpm/duty, tau 0.2 s."""
+    from host.files import modelfile
+
+    modelfile.write_model(path, modelfile.Model(
+        num=(2000.0,), den=(1.0, 5.0), sample_rate_hz=200.0, operating_point_duty=0.25,
+        operating_point_rpm=100.0, fit_estimation_percent=100.0, fit_validation_percent=100.0))
+    return str(path)
+
+
+def test_from_rpm_measures_the_duty_noise_held_there_beside_the_tuners(tmp_path):
+    # The peer holds R0 at a constant duty: its duty noise is 0, measured over the steady
+    # window (--settle-s).  With --model the tuner's figure for the board's gains stands beside
+    # it: the hall estimator's noise at R0 from the board's pole pairs and edges averaged and
+    # host tune's 20 us edge jitter (or --noise-rpm), through the loop's H2 gain.
+    from firmware.config import Config
+    from firmware.protocol_host import CONFIG_FIELDS
+    from host.tuning import engine, plant
+
+    model = _first_order_model(tmp_path / "model.json")
+    common = ("--from-rpm", "100", "--rpm", "110", "--seconds", "0.5", "--settle-s", "0.5",
+              "--steady-rpm", "1.25", "-o", str(tmp_path / "s.csv"))
+    with Peer(rate_hz=RATE_HZ) as peer:
+        peer.setpoint_q4 = 0
+        peer.gains = q23 = (16777, 83886, 0)  # kp 0.002, ki 0.01: stable on the model
+        bare = run("step", peer.path, *common, "--json")
+        modelled = run("step", peer.path, *common, "--model", model, "--json")
+        given = run("step", peer.path, *common, "--model", model, "--noise-rpm", "0.5",
+                    "--json")
+        jitter = run("step", peer.path, *common, "--model", model, "--edge-jitter-us", "40",
+                     "--json")
+        table = run("step", peer.path, *common, "--model", model)
+    for r in (bare, modelled, given, jitter, table):
+        assert r.returncode == 0, r.stderr
+    f = json.loads(bare.stdout)
+    # the peer's duty follows its speed's last 12-bit steps into R0: no noise to speak of
+    assert 0 <= f["duty_noise"] < 1e-3 and f["duty_noise_window_s"] == 0.5
+    assert "predicted" not in f and "rise_time_s" in f  # the step's figures as before
+    pred = json.loads(modelled.stdout)["predicted"]
+    sigma = engine.hall_noise_rpm(100.0, Config.pole_pairs, Config.hall_n_avg, 20.0)
+    assert pred["noise_rpm"] == pytest.approx(sigma)
+    m = plant.Model(np.array([2000.0]), np.array([1.0, 5.0]), "0" * 64, 100.0)
+    board = {name: getattr(Config, name, None) for name in CONFIG_FIELDS}  # T_CONFIG's
+    want, _ = plant.predict_step(m, board, q23, 100.0, 0.5, 110.0, noise_rpm=0.5)
+    assert json.loads(given.stdout)["predicted"]["noise_rpm"] == 0.5
+    assert json.loads(given.stdout)["predicted"]["duty_noise"] == pytest.approx(
+        want["duty_noise"], rel=1e-9)
+    assert pred["duty_noise"] == pytest.approx(want["duty_noise"] * sigma / 0.5, rel=1e-9)
+    assert json.loads(jitter.stdout)["predicted"]["noise_rpm"] == pytest.approx(
+        engine.hall_noise_rpm(100.0, Config.pole_pairs, Config.hall_n_avg, 40.0))
+    row = [line for line in table.stdout.splitlines() if "duty noise" in line]
+    assert len(row) == 1 and "over 0.5 s" in row[0], table.stdout
+    assert row[0].split()[-1:] == ["1"] and f"{pred['duty_noise']:.4g}" in row[0], row[0]
+
+
+def test_the_duty_noises_options_need_a_model_and_one_source(tmp_path):
+    model = _first_order_model(tmp_path / "model.json")
+    with Peer(rate_hz=RATE_HZ) as peer:
+        for extra, words in ((("--pole-pairs", "20"), "--pole-pairs set the duty noise"),
+                             (("--noise-rpm", "0.3", "--edge-jitter-us", "5"), "give --model"),
+                             (("--model", model, "--noise-rpm", "0.3", "--hall-avg", "3"),
+                              "--noise-rpm gives the noise: it takes no --hall-avg"),
+                             (("--model", model, "--noise-rpm", "-1"), "--noise-rpm -1"),
+                             (("--model", model, "--edge-jitter-us", "nan"),
+                              "--edge-jitter-us")):
+            r = run("step", peer.path, "--from-rpm", "100", "--rpm", "110", *extra, "-o",
+                    str(tmp_path / "s.csv"))
+            one_line_error(r, words)
+        assert p.T_SET_SETPOINT not in peer.commands  # refused before the wheel moved
