@@ -14,8 +14,11 @@ Two step tests, each tuned for and measured the same way: the paper's step from 
 the motor at its current limit, which no linear model has: it measures the actuator), then the
 ride objective (the default) at ``--small-from-rpm``: its small step to ``--small-rpm`` from the
 loop held steady, inside the limits, which measures the tuning; and its hill, the load step the
-board runs (`host step --from-rpm R0 --hill DUTY`), measured beside the tuner's hill IAE.  Ms and
-duty noise are the tuner's predictions.
+board runs (`host step --from-rpm R0 --hill DUTY`), measured beside the tuner's hill IAE; and its
+duty noise at R0, measured on a second emulator whose hall stamps jitter as the ride was tuned
+for (``host sim --set jitter_us=J``, ``host tune --edge-jitter-us J``): the steps and hills run
+without it, since their predictions are of the loop without noise and a 20 us jitter's 0.43 rpm
+would swamp a 10 rpm step's ITAE.  Ms is the tuner's prediction.
 
 On the road (``--plant road``) nothing jumps the duty: the excitation is a setpoint PRBS the
 board's own loop follows (`host excite --closed-loop`), `host identify` fits through that loop,
@@ -39,8 +42,11 @@ from host import plots
 
 FIGURES = (("rise_time_s", "rise s"), ("settling_time_s", "settle s"),
            ("overshoot_percent", "overshoot %"), ("itae", "ITAE s^2"), ("peak_duty", "peak duty"))
-# predicted by the tuner (the hill's IAE measured beside it where the demo ran the hill)
+# predicted by the tuner (the hill's IAE and the duty noise measured beside it where the demo
+# ran the hill and the noise run)
 PREDICTED = (("hill_iae_rpm_s", "hill IAE rpm s"), ("ms", "Ms"), ("duty_noise", "duty noise"))
+HALL_JITTER_US = 20.0  # the hall stamps' jitter (std, us) the ride is tuned for and measured at
+NOISE_SETTLE_S = 1.0  # the steady window the duty noise is measured over (docs/tuning.md)
 
 
 class DemoError(Exception):
@@ -61,8 +67,9 @@ def host(*args: str, json_out: bool = False) -> dict | None:
     return json.loads(proc.stdout) if json_out else None
 
 
-def start_sim(plant: str, speed: float) -> tuple[subprocess.Popen, str]:
-    cmd = [sys.executable, "-m", "host", "sim", "--plant", plant, "--fresh", "--speed", str(speed)]
+def start_sim(plant: str, speed: float, *extra: str) -> tuple[subprocess.Popen, str]:
+    cmd = [sys.executable, "-m", "host", "sim", "--plant", plant, "--fresh", "--speed", str(speed),
+           *extra]
     print("$ host " + " ".join(cmd[3:]) + " &", flush=True)
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True)
     port = proc.stdout.readline().strip() if proc.stdout else ""
@@ -134,7 +141,40 @@ def run_chain(plant: str, out: pathlib.Path, speed: float, rpm: float, small,
                 host("push", port, str(out / "gains_schedule.json"))
     finally:
         stop_sim(sim)
+    noise_section(plant, out, speed, small, result["small"]["measured"])
     return result
+
+
+def noise_section(plant: str, out: pathlib.Path, speed: float, small,
+                  measured: dict) -> None:
+    """Each ride method that ran, pushed onto a second emulator whose hall stamps jitter by
+    `HALL_JITTER_US` (the figure the ride was tuned for), held at ``small.from_rpm``: its duty
+    noise there (`host step --from-rpm`'s, over `NOISE_SETTLE_S`), into ``measured[method]
+    ["noise"]``; a method whose run fails is a row, not the end."""
+    r0, r1 = str(small.from_rpm), str(small.rpm)
+    _say(f"the duty noise at {r0} rpm: a fresh emulator whose hall stamps jitter by "
+         f"{HALL_JITTER_US:g} us (std), what the ride was tuned for")
+    sim, port = start_sim(plant, speed, "--set", f"jitter_us={HALL_JITTER_US:g}")
+    try:
+        for method in ran(measured):
+            force = ("--force",) if measured[method].get("forced") else ()
+            host("push", port, str(out / "gains_small.json"), "--method", method, *force)
+            try:
+                got = host("step", port, "--from-rpm", r0, "--rpm", r1, "--seconds", "0.5",
+                           "--settle-s", f"{NOISE_SETTLE_S:g}", "--model",
+                           str(out / "model.json"), "--json", "-o",
+                           str(out / f"noise_{method}.csv"), json_out=True) or {}
+            except DemoError as exc:
+                print(f"(the {method} noise run failed: {exc}; the motor is stopped)")
+                host("stop", port)
+                measured[method]["noise"] = {"failed": str(exc)}
+                continue
+            measured[method]["noise"] = {
+                "duty_noise": got.get("duty_noise"),
+                "duty_noise_window_s": got.get("duty_noise_window_s"),
+                "predicted": got.get("predicted", {}).get("duty_noise")}
+    finally:
+        stop_sim(sim)
 
 
 # The road's identification (docs/identification.md): 500 ms bits put the PRBS's energy
@@ -182,7 +222,8 @@ def small_signal(port: str, out: pathlib.Path, small,
     _say(f"the ride at {r0} rpm: its step {r0} -> {r1} rpm, a hill and the hall noise, over "
          f"{seconds} s")
     host("tune", str(out / "model.json"), "--from-rpm", r0, "--setpoint", r1, "--horizon",
-         seconds, "-o", str(out / "gains_small.json"), "--plot", str(out / "tune_small.png"))
+         seconds, "--edge-jitter-us", f"{HALL_JITTER_US:g}", "-o", str(out / "gains_small.json"),
+         "--plot", str(out / "tune_small.png"))
     gains = json.loads((out / "gains_small.json").read_text())
     measured = {}
     hill = str(gains["objective"].get("hill_duty", -0.05))
@@ -247,13 +288,15 @@ def table(gains: dict, measured: dict) -> str:
              f"0..{objective['horizon_s']:g} s",
              f"{'method':>18} " + " ".join(f"{label:>22}" for _, label in FIGURES)
              + " " + " ".join(f"{label:>17}" for _, label in PREDICTED)
-             + "   (measured on the emulator / predicted by the tuner; Ms and duty noise "
+             + "   (measured on the emulator / predicted by the tuner; a lone figure is "
                "predicted)"]
     for method, row in gains["methods"].items():
         got = measured.get(method, {})
         cells = [f"{_fmt(got.get(key))} / {_fmt(row.get(key))}" for key, _ in FIGURES]
-        hill = got.get("hill", {})  # measured where the demo ran the hill on the board
-        cells += [((f"{_fmt(hill[key])} / " if key in hill else "") + _fmt(row.get(key)))
+        # measured where the demo ran the hill and the noise run on the board
+        extra = {**got.get("hill", {}), **{k: v for k, v in got.get("noise", {}).items()
+                                           if k == "duty_noise"}}
+        cells += [((f"{_fmt(extra[key])} / " if key in extra else "") + _fmt(row.get(key)))
                   .rjust(17) for key, _ in PREDICTED]
         mark = (" (forced)" if got.get("forced") else "") + (
             f" (not run: {got['skipped']})" if "skipped" in got else "") + (
@@ -323,7 +366,8 @@ def main(argv: list[str] | None = None) -> int:
     _say("results: the step from rest (the paper's: duty and current limits)")
     print(table(result["gains"], result["measured"]))
     _say("results: the ride at the operating point (its small step inside the limits: the "
-         "tuning; its hill on the board too, measured / predicted; Ms and noise predicted)")
+         f"tuning; its hill and its duty noise, with the halls jittered by {HALL_JITTER_US:g} "
+         "us, on the board too, measured / predicted; Ms predicted)")
     print(table(result["small"]["gains"], result["small"]["measured"]))
     if "schedule" in result:
         _say("results: a gain schedule on the road (predicted on the surveyed models; between "

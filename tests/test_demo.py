@@ -22,6 +22,20 @@ MEASURED = {"itae": 0.06, "rise_time_s": 0.2, "settling_time_s": 0.6, "overshoot
             "peak_duty": 0.5, "steady_state_error": 0.0}
 
 
+def _fake_sims(monkeypatch) -> list[tuple]:
+    """`demo.start_sim` as emulators on /dev/fake0, /dev/fake1, ...: the extra `host sim`
+    arguments of each, in order."""
+    sims: list[tuple] = []
+
+    def start_sim(plant, speed, *extra):
+        sims.append(extra)
+        return None, f"/dev/fake{len(sims) - 1}"
+
+    monkeypatch.setattr(demo, "start_sim", start_sim)
+    monkeypatch.setattr(demo, "stop_sim", lambda proc: None)
+    return sims
+
+
 @pytest.fixture
 def fake_host(monkeypatch, tmp_path):
     """`demo.host` as a board where zn's margins and simc-pi's instability are refused by push,
@@ -82,10 +96,10 @@ def test_the_road_never_jumps_the_duty_and_says_whether_a_schedule_pays(monkeypa
         return dict(MEASURED) if json_out else None
 
     monkeypatch.setattr(demo, "host", host)
-    monkeypatch.setattr(demo, "start_sim", lambda plant, speed: (None, "/dev/fake"))
-    monkeypatch.setattr(demo, "stop_sim", lambda proc: None)
+    _fake_sims(monkeypatch)
     small = argparse.Namespace(from_rpm=200.0, rpm=210.0, seconds=2.0)
     result = demo.run_chain("road", tmp_path, 2.0, 250.0, small, wanted=("firefly",))
+    calls = [c for c in calls if "/dev/fake1" not in c]  # the noise run's board is another
     excites = [c for c in calls if c[0] == "excite"]
     assert len(excites) == 1 and "--closed-loop" in excites[0]
     survey = [i for i, c in enumerate(calls) if c[0] == "survey"]
@@ -96,3 +110,42 @@ def test_the_road_never_jumps_the_duty_and_says_whether_a_schedule_pays(monkeypa
         calls) - 1)  # the table last, so no later push replaces it
     text = demo.schedule_table(result["schedule"])
     assert "100|175" in text and text.endswith(f"decision: {decision['reason']}")
+
+
+def test_the_duty_noise_is_measured_where_the_halls_jitter_as_the_ride_was_tuned_for(
+        fake_host, monkeypatch, tmp_path):
+    # the steps and hills on the first emulator (no jitter: their predictions are of the loop
+    # without noise); each ride method that ran pushed onto a second one whose hall stamps
+    # jitter by the figure the ride was tuned for, its duty noise at R0 beside the prediction
+    sims = _fake_sims(monkeypatch)
+    inner = demo.host
+
+    def host(*args, json_out=False):
+        got = inner(*args, json_out=json_out)
+        if args[0] == "step" and "--model" in args:
+            got.update(duty_noise=0.0123, duty_noise_window_s=1.0,
+                       predicted={"duty_noise": 0.0101})
+        return got
+
+    monkeypatch.setattr(demo, "host", host)
+    small = argparse.Namespace(from_rpm=200.0, rpm=210.0, seconds=2.0)
+    result = demo.small_signal("/dev/ride", tmp_path, small, wanted=None)
+    demo.noise_section("bench", tmp_path, 4.0, small, result["measured"])
+    jitter = f"{demo.HALL_JITTER_US:g}"
+    assert sims == [("--set", f"jitter_us={jitter}")]
+    tune = [c for c in fake_host if c[0] == "tune"]
+    assert tune[0][tune[0].index("--edge-jitter-us") + 1] == jitter  # the same figure
+    on_noisy = [c for c in fake_host if "/dev/fake0" in c]
+    pushes = [c for c in on_noisy if c[0] == "push"]
+    assert [c[c.index("--method") + 1] for c in pushes] == ["firefly", "zn"]  # what ran
+    assert "--force" in pushes[1] and "--force" not in pushes[0]  # forced as on the first
+    steps = [c for c in on_noisy if c[0] == "step"]
+    assert all("--from-rpm" in c and "--model" in c and "--hill" not in c for c in steps)
+    assert all(c[c.index("--settle-s") + 1] == f"{demo.NOISE_SETTLE_S:g}" for c in steps)
+    measured = result["measured"]
+    assert measured["firefly"]["noise"] == {"duty_noise": 0.0123, "duty_noise_window_s": 1.0,
+                                            "predicted": 0.0101}
+    assert "noise" not in measured["simc-pi"] and "noise" not in measured["amigo-pid"]
+    rows = {line.split()[0]: line for line in demo.table(result["gains"], measured).splitlines()}
+    assert "0.0123 / 0.01" in rows["firefly"] and "0.0123 / 0.01" in rows["zn"]
+    assert "/ 0.01" not in rows["amigo-pid"]  # its step failed: the noise predicted alone
