@@ -88,10 +88,11 @@ def hall_noise_rpm(rpm: float, pole_pairs: int, n_avg: int, edge_jitter_us: floa
 
     The firmware (`firmware.hall.HallRpm`) turns the span of the last ``n_avg`` edges into
     rpm; with 6 p edges a revolution the span is ``n_avg 10 / (rpm p)`` s, and the jitter of
-    its two ends (``edge_jitter_us`` each, the IRQ's latency and the us clock) gives
-    ``rpm sqrt(2) jitter / span``; added in quadrature, the 1/16 rpm quantisation of rpm_q4.
-    At fewer edges than one a control period the estimate repeats, which this white-noise
-    figure does not model.
+    its two ends (``edge_jitter_us`` each: the standard deviation of one stamp's error, the
+    IRQ's latency and the us clock; the emulator's `hil_sim.halls.HallSensors` ``jitter_us``
+    means the same) gives ``rpm sqrt(2) jitter / span``; added in quadrature, the 1/16 rpm
+    quantisation of rpm_q4.  At fewer edges than one a control period the estimate repeats,
+    which this white-noise figure does not model.
     """
     if not (rpm > 0 and pole_pairs > 0 and n_avg > 0 and edge_jitter_us >= 0):
         raise ValueError("hall noise needs rpm, pole pairs and edges averaged > 0, jitter >= 0")
