@@ -148,6 +148,9 @@ def command(port: str, rpm: float | None, from_rpm: float, hill_duty: float | No
     given = [k for k, v in hall.items() if v is not None]
     if given and model_path is None:
         raise HostError(f"{', '.join(given)} set the duty noise's prediction: give --model")
+    if given and from_rpm == 0:
+        raise HostError(f"{', '.join(given)}: the duty noise is measured at a held speed: "
+                        "give --from-rpm")
     if noise_rpm is not None and len(given) > 1:
         raise HostError(f"--noise-rpm gives the noise: it takes no {', '.join(given[1:])}")
     model = None

@@ -267,7 +267,9 @@ def test_the_duty_noises_options_need_a_model_and_one_source(tmp_path):
                               "--noise-rpm gives the noise: it takes no --hall-avg"),
                              (("--model", model, "--noise-rpm", "-1"), "--noise-rpm -1"),
                              (("--model", model, "--edge-jitter-us", "nan"),
-                              "--edge-jitter-us")):
+                              "--edge-jitter-us"),
+                             (("--model", model, "--from-rpm", "0", "--pole-pairs", "20"),
+                              "measured at a held speed: give --from-rpm")):
             r = run("step", peer.path, "--from-rpm", "100", "--rpm", "110", *extra, "-o",
                     str(tmp_path / "s.csv"))
             one_line_error(r, words)
