@@ -67,10 +67,11 @@ class Steady:
             return None
         rpms = [r[1] for r in self.rows]
         spread = max(rpms) - min(rpms)
-        band = max(self.band_rpm, BAND_SIGMAS * row_noise_rpm(rpms))
-        if spread > band:
-            self.status = f"the speed spans {spread:.3g} rpm, band {band:.3g}"
-            return None
+        if spread > self.band_rpm:  # the noise's band only then: it costs a pass
+            band = max(self.band_rpm, BAND_SIGMAS * row_noise_rpm(rpms))
+            if spread > band:
+                self.status = f"the speed spans {spread:.3g} rpm, band {band:.3g}"
+                return None
         n = len(rpms)
         mean = sum(rpms) / n
         var = max(0.0, sum(r * r for r in rpms) / n - mean * mean)

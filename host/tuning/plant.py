@@ -13,7 +13,7 @@ from host.errors import HostError
 from host.tuning import discrete, engine, limits, operating
 
 RIDE_STEP = 0.05  # the ride's small step: 5 % of the operating point's speed
-EDGE_JITTER_US = 20.0  # a hall stamp's latency std by default: an MCU's IRQ and us clock
+EDGE_JITTER_US = 20.0  # a hall stamp's error (std, us) by default: host tune's --edge-jitter-us
 
 
 @dataclass(frozen=True)
