@@ -46,7 +46,7 @@ FIGURES = (("rise_time_s", "rise s"), ("settling_time_s", "settle s"),
 # ran the hill and the noise run)
 PREDICTED = (("hill_iae_rpm_s", "hill IAE rpm s"), ("ms", "Ms"), ("duty_noise", "duty noise"))
 HALL_JITTER_US = 20.0  # the hall stamps' jitter (std, us) the ride is tuned for and measured at
-NOISE_SETTLE_S = 1.0  # the steady window the duty noise is measured over (docs/tuning.md)
+NOISE_SETTLE_S = 2.0  # the steady window the duty noise is measured over: its std to ~7 %
 
 
 class DemoError(Exception):
