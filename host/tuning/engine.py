@@ -422,7 +422,8 @@ _NAMES = ("kp", "ki", "kd")
 # that the plateau cannot hold reaches it from the rest.
 RIDE_SETTINGS = firefly.Settings(starts=6, n_fireflies=9, polish_islands=2, polish_points=54,
                                  polish_steps=36)
-PID_KD_FLOOR = 1e-3  # the PID island's kd floor, in units of Ku Pu (ZN's PID kd is Ku Pu / 8)
+PID_KD_FLOOR = 1e-2  # the PID island's kd floor, in units of Ku Pu (ZN's PID kd is Ku Pu / 8)
+_PID_FLOOR_MAX = 0.75  # the floor's highest place in kd's unit range (a narrow --bounds)
 
 
 def search_settings(problem: Problem) -> firefly.Settings:
@@ -520,14 +521,15 @@ def island_floors(problem: Problem, bounds: firefly.Bounds,
                   settings: firefly.Settings) -> np.ndarray | None:
     """The islands' floors in ``bounds``' unit box (`firefly.minimise`): for the ride with two
     islands or more, every island but the first keeps kd at ``PID_KD_FLOOR`` Ku Pu or above
-    (a PID: below it the derivative's gain at the ultimate frequency is under 1 % of Ku, the
-    PI plateau), and at most half its unit range, so that a narrow ``--bounds`` kd range still
-    leaves that island a box; None (no floors) otherwise."""
+    (a PID: below it the derivative's gain at the ultimate frequency is under 6.3 % of Ku, the
+    PI plateau and its slopes, which the first island searches), and at most
+    ``_PID_FLOOR_MAX`` of its unit range, so that a narrow ``--bounds`` kd range still leaves
+    that island a box; None (no floors) otherwise."""
     if problem.objective != "ride" or settings.polish_islands < 2:
         return None
     ult = zn.discrete_ultimate(problem.plant, problem.config.delay_samples)
     floors = np.zeros((settings.polish_islands, 3))
     if ult.finite:
         kd = np.array([[bounds.lower[0], bounds.lower[1], PID_KD_FLOOR * ult.ku * ult.pu_s]])
-        floors[1:, 2] = min(float(bounds.to_unit(kd)[0, 2]), 0.5)
+        floors[1:, 2] = min(float(bounds.to_unit(kd)[0, 2]), _PID_FLOOR_MAX)
     return floors

@@ -69,6 +69,17 @@ def test_the_ride_search_lands_in_the_best_basin_from_every_seed():
     assert all(r.gains[2] > 1e-4 for r in found), [r.gains for r in found]  # a PID, not a PI
 
 
+def test_under_the_noise_limit_the_pid_island_keeps_off_the_pi_plateau():
+    """dead2 under the default limits: beside the PI plateau (kd ~ 0, cost 0.294-0.296) the
+    PID basins sit between the Ms and the noise limits (0.264-0.283); with the PID island's kd
+    floor at 10**-3 Ku Pu (at most half kd's range) these seeds ended on the plateau
+    (0.2954-0.2956); at 10**-2 Ku Pu (`engine.PID_KD_FLOOR`) they end in a PID basin."""
+    problem = bench_tune.ride_problem(bench_tune.TUNING_PLANTS["dead2"])
+    found = [engine.search(problem, seed=s).result for s in (1005, 1013, 1020)]
+    assert all(r.cost < 0.285 and r.gains[2] > 1e-4 for r in found), [
+        (r.cost, r.gains) for r in found]
+
+
 def test_a_widened_ride_search_continues_from_its_best_instead_of_searching_again():
     """reson2 (a settings plant): the ride's optimum lies above kp's default upper bound (its
     Ku: the derivative's lead lets kp pass it); the search widens kp's bound and continues from
