@@ -112,7 +112,7 @@ class App:
         self.req_out = 0
         self.svc_faults = 0  # faults the main loop owns (store, watchdog), or'ed into faults()
         self.quit = 0  # set after T_REPL's ACK: the board's run loop returns
-        self.conn_id = _boot_conn_id()  # ping reports it; changed whenever the motor rests
+        self.conn_id = _boot_conn_id()  # ping reports it; changed at rest, trial start
         # the telemetry ring: the control step fills slot _tw, the main loop sends from _tr
         n = cfg.telemetry_slots
         self._slots = []  # type: list
@@ -296,7 +296,8 @@ class App:
             self._idle()
 
     def _new_conn(self):
-        """The motor comes to rest: commands made before now are stale (protocol.E_STALE)."""
+        """The motor comes to rest, or a trial starts: commands made before now are stale
+        (protocol.E_STALE)."""
         self.conn_id = (self.conn_id + 1) & 0xFFFF
 
     def _restore(self, how):
@@ -406,6 +407,7 @@ class App:
                 return p.E_OUT_OF_RANGE  # no speed held to try the gains at
             self.pid.stage(v[0])
             self.trial.start(v[1], v[2], v[3], v[4], self.faults(), self.duty_q27)
+            self._new_conn()  # its frame is stale from now on; its keep carries the new id
             return 0
         self._return_mode = mode
         if ftype == p.T_RELAY:

@@ -87,11 +87,13 @@ TARGET_DUTY = const(0)  # amplitude in duty x 2**15, open loop, around the duty 
 TARGET_SETPOINT = const(1)  # amplitude in rpm_q4, closed loop, around the setpoint
 TARGET_LOAD = const(2)  # step only: duty x 2**15 added to the held loop's output (a hill)
 
-# Commands that can start the motor: their last field is the board's connection id, drawn at
-# boot and changed whenever the motor comes to rest (stop, e-stop, comm timeout, fault, a
-# test's end), which ping reports; the board refuses a stale one (E_STALE), so an old frame
-# replayed after a stop cannot restart the motor (docs/safety.md, "Replayed frames").
-CONN_COMMANDS = (T_SET_SETPOINT, T_STEP, T_PRBS, T_CHIRP, T_RELAY)
+# Commands that can start the motor or change what drives it: their last field is the board's
+# connection id, drawn at boot and changed whenever the motor comes to rest (stop, e-stop, comm
+# timeout, fault, a test's end) or a trial starts, which ping reports; the board refuses a stale
+# one (E_STALE), so an old frame replayed after a stop cannot restart the motor, nor a trial
+# frame start its trial twice (docs/safety.md, "Replayed frames").  keep carries the id its
+# trial's ACK gave (the host gives it, not a fresh one): a keep is for that trial only.
+CONN_COMMANDS = (T_SET_SETPOINT, T_STEP, T_PRBS, T_CHIRP, T_RELAY, T_TRIAL, T_KEEP)
 
 
 def stale_field(ftype, values, conn_id):
@@ -126,8 +128,8 @@ REQUEST = {
     T_REPL: b"",
     T_CONFIG: b"",
     T_COUNTERS: b"",
-    T_TRIAL: b"<iiiIHHB",  # ..., table: 1 tries the table held by T_TABLE (run 0) instead
-    T_KEEP: b"<B",
+    T_TRIAL: b"<iiiIHHBH",  # ..., table: 1 tries the table held by T_TABLE (run 0); conn_id
+    T_KEEP: b"<BH",  # keep, the trial's conn_id (its ACK's)
     T_RELAY_RESULT: b"",
     T_TABLE: b"<BBBhiii",  # run, index, count, rpm_q4, kp_q23, ki_q23, kd_q23
     T_GET_TABLE: b"<B",  # index
@@ -142,6 +144,7 @@ REPLY = {
     T_CLEAR_FAULTS: b"<H",
     T_RELAY_RESULT: b"<BBHHIII",
     T_GET_TABLE: b"<BBhiii",  # points (0: one gain set runs), entry in force, the point
+    T_TRIAL: b"<H",  # the connection id the trial runs under: its keep carries it
 }
 # board -> host messages other than ACK
 MESSAGE = {
@@ -165,8 +168,8 @@ RANGES = {
     T_CHIRP: ((0, 1), (1, 32767), (1, 65535), (1, 65535), (100, 600000), _CONN),
     T_RELAY: ((1, 32767), (0, 3200), _CONN),
     T_TRIAL: ((0, (KP_MAX << GAIN_Q) - 1), (0, (KI_MAX << GAIN_Q) - 1),
-              (0, (KD_MAX << GAIN_Q) - 1), (500, 600000), (1, 3200), (16, 32767), (0, 1)),
-    T_KEEP: ((0, 1),),
+              (0, (KD_MAX << GAIN_Q) - 1), (500, 600000), (1, 3200), (16, 32767), (0, 1), _CONN),
+    T_KEEP: ((0, 1), _CONN),
     T_GET_TABLE: ((0, 7),),
 }
 RANGES[T_SAVE_GAINS] = RANGES[T_SET_GAINS]

@@ -210,8 +210,8 @@ _REQUEST_FIELDS = {
     T_RELAY: ("amplitude_duty_q15", "hysteresis_rpm_q4", "conn_id"),
     T_STOP: (), T_ESTOP: (), T_STATUS: (), T_CLEAR_FAULTS: (), T_REPL: (), T_CONFIG: (),
     T_COUNTERS: (),
-    T_TRIAL: _GAINS + ("window_ms", "band_rpm_q4", "limit_rpm_q4", "table"),
-    T_KEEP: ("keep",), T_RELAY_RESULT: (),
+    T_TRIAL: _GAINS + ("window_ms", "band_rpm_q4", "limit_rpm_q4", "table", "conn_id"),
+    T_KEEP: ("keep", "trial_conn_id"), T_RELAY_RESULT: (),
     T_TABLE: ("run", "index", "count", "rpm_q4") + _GAINS,
     T_GET_TABLE: ("index",),
 }
@@ -228,6 +228,7 @@ _REPLY_FIELDS = {
     T_RELAY_RESULT: ("state", "cycles", "amplitude_duty_q15", "hysteresis_rpm_q4", "high_steps",
                      "low_steps", "pp_sum_rpm_q4"),
     T_GET_TABLE: ("points", "entry", "rpm_q4") + _GAINS,
+    T_TRIAL: ("conn_id",),
 }
 _MESSAGE_FIELDS = {
     T_NAK: ("command", "error", "field"),
@@ -261,7 +262,8 @@ ERROR_NAMES = {
     E_BUSY: "busy (a test is running)", E_FAULT_ACTIVE: "a fault is latched",
     E_STORE_FAILED: "flash write failed", E_NOT_RESPONSE: "not a command",
     E_RUNNING: "the motor is running: stop it first",
-    E_STALE: "stale connection id (the board stopped since this command was made)",
+    E_STALE: "stale connection id (the board stopped, or a trial started, since this command "
+             "was made)",
     E_NO_TRIAL: "no trial is running (it ended: see host status)",
     E_GAINS_DIFFER: "the board runs other gains than these",
 }

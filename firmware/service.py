@@ -157,8 +157,8 @@ class Service:
         elif ftype == p.T_CLEAR_FAULTS:
             app.svc_faults &= FAULT_STORE  # the store flag stays until a good save
             data = p.pack_ack(ftype, seq, (app.req_out | app.svc_faults,))
-        else:
-            data = p.pack_ack(ftype, seq)
+        else:  # a trial's ACK: the connection id it runs under, which its keep must carry
+            data = p.pack_ack(ftype, seq, (app.conn_id,) if ftype == p.T_TRIAL else ())
         self._send(data, key)
         if ftype == p.T_REPL and not err:
             app.quit = 1
@@ -201,8 +201,6 @@ class Service:
             from firmware.table import reply
 
             return -1, p.pack_ack(ftype, seq, reply(t, values[0], app.pid.schedule is t))
-        if ftype == p.T_KEEP:
-            return self._post(ftype, values)
         if ftype == p.T_SAVE_GAINS:
             return -1, self._save(ftype, seq, values)
         if ftype == p.T_STREAM:
@@ -249,13 +247,13 @@ class Service:
                 return 2, None
         # the fallback is what runs, whole: a gain set's coefficients, or a table
         return self._post(p.T_TRIAL, (trial, app.pid.source(), max(1, self._steps(values[3])),
-                                      values[4], values[5]))
+                                      values[4], values[5], values[7]))
 
     def _refuse(self, ftype):
         """The error code for a command the present state forbids, else 0 (the control step
-        checks again when it takes the command)."""
-        if (ftype != p.T_SET_SETPOINT and ftype != p.T_RELAY and ftype != p.T_TRIAL
-                and not _is_test(ftype)):
+        checks again when it takes the command): for the commands that can start the motor
+        or a trial; a keep is the trial's own."""
+        if ftype == p.T_KEEP or ftype not in p.CONN_COMMANDS:
             return 0
         app = self.app
         if app.fs.faults & BLOCKING:

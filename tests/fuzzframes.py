@@ -44,9 +44,9 @@ REQUEST_BYTES = {
     0x0F: 0,  # repl
     0x15: 0,  # config
     0x16: 0,  # counters
-    0x17: 3 * I32 + U32 + U16 + U16 + U8,  # trial: kp, ki, kd q23, window_ms, band, limit
-    # rpm_q4, table
-    0x18: U8,  # keep
+    0x17: 3 * I32 + U32 + U16 + U16 + U8 + U16,  # trial: kp, ki, kd q23, window_ms, band,
+    # limit rpm_q4, table, conn_id
+    0x18: U8 + U16,  # keep: keep, trial_conn_id (the trial ACK's)
     0x19: 0,  # relay_result
     0x1A: 3 * U8 + I16 + 3 * I32,  # table: run, index, count, rpm_q4, kp, ki, kd q23
     0x1B: U8,  # get_table: index
@@ -70,6 +70,7 @@ REPLY_BYTES = {  # the ACK's fields after the command type byte
     0x19: U8 + U8 + U16 + U16 + 3 * U32,  # relay_result: state, cycles, amplitude_duty_q15,
     # hysteresis_rpm_q4, high_steps, low_steps, pp_sum_rpm_q4
     0x1B: 2 * U8 + I16 + 3 * I32,  # get_table: points, entry, rpm_q4, kp, ki, kd q23
+    0x17: U16,  # trial: conn_id (the one its keep carries)
 }
 MESSAGE_BYTES = {  # board -> host, other than ACK
     0x11: 3 * U8,  # nak: command, error, field

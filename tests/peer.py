@@ -357,7 +357,9 @@ class Peer:
         elif ftype == p.T_TRIAL:
             self.trial = 1  # running (the fake has no supervisor: it keeps or reverts on KEEP)
             self.gains = values[:3]
-        elif ftype == p.T_KEEP:
+            self.conn_id = (self.conn_id + 1) & 0xFFFF  # as the firmware: keep carries this id
+            reply = (self.conn_id,)
+        elif ftype == p.T_KEEP:  # its own trial's id, checked above as the firmware does
             self.trial = 2 if values[0] else 3
         elif ftype == p.T_GET_TABLE:
             reply = (0, p.ENTRY_NONE, 0, 0, 0, 0)  # the fake runs one gain set

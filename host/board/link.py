@@ -130,7 +130,8 @@ class Link:
         repeated sequence number with its earlier reply, so a retry never applies a command twice.
         """
         with self._request_lock:
-            if ftype in protocol.CONN_COMMANDS:
+            if (ftype in protocol.CONN_COMMANDS
+                    and len(values) < len(protocol.REQUEST[ftype][1])):
                 values = self._with_conn_id(values)
             return self._request(ftype, values)
 
@@ -139,7 +140,8 @@ class Link:
 
         Commands that can start the motor carry it and the board refuses an old one, so a
         stale or replayed copy cannot restart a stopped motor (docs/safety.md); callers never
-        see it."""
+        see it, but for keep, which carries the id its trial's ACK gave (a keep is for that
+        trial only, however late it comes)."""
         names = protocol.REPLY[protocol.T_PING][1]
         return (*values, self._request(protocol.T_PING, ())[names.index("conn_id")])
 

@@ -32,7 +32,7 @@ from host import faults
 from host.board import capture, experiments, motion, settle
 from host.board import link as linkmod
 from host.board import table as tablemod
-from host.errors import HostError
+from host.errors import HostError, Refused
 from host.files import gainsfile
 from host.files.runlog import read_run
 
@@ -168,9 +168,9 @@ def run(lnk, info, q23, r0, r1, seconds, band_rpm, output, predicted, settle_s,
     limit_rpm = max(30.0, 5.0 * abs(r1 - r0))
     if points is not None:
         tablemod.send(lnk, points, run=False)  # held for the trial below
-    lnk.request(p.T_TRIAL, (*q23, window_ms, round(band_rpm * RPM_ONE),
-                            min(32767, round(limit_rpm * RPM_ONE)),
-                            0 if points is None else 1))
+    (trial_conn,) = lnk.request(p.T_TRIAL, (*q23, window_ms, round(band_rpm * RPM_ONE),
+                                            min(32767, round(limit_rpm * RPM_ONE)),
+                                            0 if points is None else 1))
     result = {"from_rpm": r0, "to_rpm": r1, "band_rpm": round(band_rpm, 3),
               "limit_rpm": limit_rpm, "window_ms": window_ms, "run_log": output}
     try:
@@ -199,7 +199,7 @@ def run(lnk, info, q23, r0, r1, seconds, band_rpm, output, predicted, settle_s,
                   {k: predicted[k] for k in ("rise_time_s", "settling_time_s",
                                              "overshoot_percent", "itae", "iae")})
     why = verdict(measured, predicted) if predicted is not None else None
-    lnk.request(p.T_KEEP, (0 if why else 1,))
+    verdict_of(lnk, trial_conn, not why)
     state = linkmod.status(lnk)["trial"]
     if why:
         return {**result, "kept": False, "by": "host", "why": why}
@@ -212,6 +212,21 @@ def run(lnk, info, q23, r0, r1, seconds, band_rpm, output, predicted, settle_s,
                             f"{'no table' if running is None else running.points}, not the "
                             "table tried")
     return {**result, "kept": True, "by": "host", "why": None}
+
+
+def verdict_of(lnk, trial_conn: int, keep: bool) -> None:
+    """The host's verdict on the trial the board started under ``trial_conn`` (its ACK's
+    connection id): the board takes it for that trial only, so a late keep never keeps a
+    later trial; HostError naming the trial if the board now runs another or rested since."""
+    try:
+        lnk.request(p.T_KEEP, (1 if keep else 0, trial_conn))
+    except Refused as exc:
+        if exc.error != p.E_STALE:
+            raise
+        raise HostError(f"board on {lnk.port} refused the {'keep' if keep else 'revert'} of "
+                        f"the trial it started under connection id {trial_conn}: the board "
+                        "rested or began another trial since, so it no longer runs these "
+                        "gains") from exc
 
 
 def reverted(lnk, result: dict) -> dict | None:

@@ -47,3 +47,31 @@ def test_the_prediction_is_of_the_model_behind_its_dead_time():
     m1, s1 = trial.predict(late, g, q23, 200.0, 210.0, 3.0)
     assert m1["phase_margin_deg"] < m0["phase_margin_deg"] - 5
     assert s1["overshoot_percent"] > s0["overshoot_percent"] + 2  # less damped behind it
+
+
+def test_the_verdict_is_for_its_own_trial_and_a_refused_one_is_one_line():
+    """keep carries the connection id the trial's ACK gave, not a fresh one from a ping (the
+    fake board's ping says 1), and the board's `stale` NAK (it rested, or another trial
+    began, since) is one HostError naming the trial and the verdict."""
+    from firmware import protocol_host as p
+    from host.board.link import Link
+    from host.errors import HostError
+    from tests.fakeport import FakePort, board
+
+    def answer(ftype, seq, values):
+        if ftype == p.T_KEEP and values[1] != 0x1234:  # the trial running is 0x1234's
+            return [(0.0, p.pack_nak(ftype, seq, p.E_STALE, 1))]
+        return board(ftype, seq, values)
+
+    port = FakePort(answer)
+    with Link("fake", ser=port, timeout_s=0.1, retries=2, heartbeat_s=None) as lnk:
+        trial.verdict_of(lnk, 0x1234, True)
+        assert port.written == [(p.T_KEEP, port.written[0][1], (1, 0x1234))]
+        try:
+            trial.verdict_of(lnk, 0x1233, False)
+        except HostError as exc:
+            msg = str(exc)
+        else:
+            raise AssertionError("a stale revert was not reported")
+    assert "\n" not in msg and msg.startswith("board on fake refused the revert of the trial "
+                                              "it started under connection id 4659"), msg

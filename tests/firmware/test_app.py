@@ -22,6 +22,7 @@ from firmware.protocol_host import (
     R_CHATTER,
     R_EXCURSION,
     R_GROWING,
+    R_HOST,
     R_NONE,
     R_OSCILLATION,
     R_SILENCE,
@@ -940,15 +941,15 @@ def test_a_kept_trial_keeps_its_gains():
     rig = _trial_rig("trialkeep")
     try:
         trial = (gain_to_q23(0.003), gain_to_q23(0.015), 0)
-        rig.ok(p.T_TRIAL, trial + (5000, 3 * RPM_ONE, 60 * RPM_ONE, 0))
+        (conn,) = rig.ok(p.T_TRIAL, trial + (5000, 3 * RPM_ONE, 60 * RPM_ONE, 0))
         rig.step(100)
         assert _trial_state(rig) == (TRIAL_RUNNING, R_NONE)
         assert rig.ok(p.T_GET_GAINS) == trial
         assert rig.request(p.T_SET_GAINS, _GAINS) == ("nak", p.E_BUSY, p.NO_FIELD)
-        rig.ok(p.T_KEEP, (1,))
+        rig.ok(p.T_KEEP, (1, conn))
         rig.step(2000)  # past the window: nothing reverts a kept trial
         assert _trial_state(rig) == (TRIAL_KEPT, R_NONE) and rig.ok(p.T_GET_GAINS) == trial
-        assert rig.request(p.T_KEEP, (1,)) == ("nak", p.E_NO_TRIAL, p.NO_FIELD)
+        assert rig.request(p.T_KEEP, (1, conn)) == ("nak", p.E_NO_TRIAL, p.NO_FIELD)
     finally:
         _done(rig)
 
@@ -1001,6 +1002,94 @@ def test_a_silent_host_reverts_a_trial():
         rig.step(150)  # 0.75 s without a frame
         assert _trial_state(rig) == (TRIAL_REVERTED, R_SILENCE)
         assert rig.app.pid.gains_q23() == _GAINS
+    finally:
+        _done(rig)
+
+
+def _sent(rig, ftype, values):
+    """Send a command (with the present connection id if it carries one): (its wire bytes,
+    the board's reply), so a test can deliver the same bytes again later."""
+    seq = rig.next_seq()
+    frame = p.pack_command(ftype, seq, rig.with_conn_id(ftype, values))
+    rig.send(frame)
+    return frame, rig.reply(ftype, seq)
+
+
+def test_a_trial_frame_starts_one_trial_and_a_keep_is_for_its_own_trial_only():
+    """A trial frame delivered again (a retry, a late copy) never starts its trial a second
+    time, and a keep (or revert) applies only to the trial whose ACK gave its id: in every
+    state after the trial (running, kept, reverted by the host or by the board)."""
+    rig = _trial_rig("trialreplay")
+    try:
+        first = (gain_to_q23(0.003), gain_to_q23(0.015), 0)
+        frame1, (ack, (conn1,)) = _sent(rig, p.T_TRIAL, first + (60000, 3 * RPM_ONE,
+                                                                 60 * RPM_ONE, 0))
+        rig.step(100)
+        rig.send(frame1)  # a retry at once: the same ACK again, the trial not restarted
+        assert rig.reply(p.T_TRIAL, frame_seq(frame1)) == ("ack", (conn1,))
+        assert ack == "ack" and conn1 == rig.ok(p.T_PING)[-1]  # the id the trial runs under
+        assert rig.app.trial.steps > 100
+        assert _replay(rig, frame1, p.T_TRIAL) == ("nak", p.E_BUSY, p.NO_FIELD)  # running
+        stale_keep = ("nak", p.E_STALE, 1)
+        assert rig.request(p.T_KEEP, (1, (conn1 - 1) & 0xFFFF)) == stale_keep  # made before
+        assert _trial_state(rig) == (TRIAL_RUNNING, R_NONE)
+        keep1, reply = _sent(rig, p.T_KEEP, (1, conn1))
+        assert reply == ("ack", ())
+        assert _trial_state(rig) == (TRIAL_KEPT, R_NONE) and rig.ok(p.T_GET_GAINS) == first
+        # kept: the trial frame again starts nothing
+        assert _replay(rig, frame1, p.T_TRIAL) == ("nak", p.E_STALE, 7)
+        assert _trial_state(rig) == (TRIAL_KEPT, R_NONE)
+        # a second trial: the first one's keep, delivered late, does not keep it
+        second = (gain_to_q23(0.004), gain_to_q23(0.02), 0)
+        frame2, (_, (conn2,)) = _sent(rig, p.T_TRIAL, second + (60000, 3 * RPM_ONE,
+                                                                60 * RPM_ONE, 0))
+        assert conn2 != conn1
+        assert _replay(rig, keep1, p.T_KEEP) == stale_keep
+        assert _trial_state(rig) == (TRIAL_RUNNING, R_NONE) and rig.ok(p.T_GET_GAINS) == second
+        rig.ok(p.T_KEEP, (0, conn2))  # the host's revert, for its own trial
+        assert _trial_state(rig) == (TRIAL_REVERTED, R_HOST) and rig.ok(p.T_GET_GAINS) == first
+        assert _replay(rig, frame2, p.T_TRIAL) == ("nak", p.E_STALE, 7)
+        assert _trial_state(rig) == (TRIAL_REVERTED, R_HOST) and rig.ok(p.T_GET_GAINS) == first
+        # reverted by the board (its window ended): its frame again does not try them again
+        frame3, (_, (conn3,)) = _sent(rig, p.T_TRIAL, second + (1000, 3 * RPM_ONE,
+                                                                60 * RPM_ONE, 0))
+        rig.step(520)
+        assert _trial_state(rig) == (TRIAL_REVERTED, R_TIMEOUT)
+        assert _replay(rig, frame3, p.T_TRIAL) == ("nak", p.E_STALE, 7)
+        assert rig.request(p.T_KEEP, (1, conn3)) == ("nak", p.E_NO_TRIAL, p.NO_FIELD)
+        assert _trial_state(rig) == (TRIAL_REVERTED, R_TIMEOUT)
+        assert rig.ok(p.T_GET_GAINS) == first and rig.app.mode == MODE_SPEED
+    finally:
+        _done(rig)
+
+
+def test_a_vanished_hosts_late_trial_and_keep_do_nothing_under_the_next_hosts_speed():
+    """Host A tries gains and vanishes; the board reverts (silence), ramps down and rests.
+    Host B then holds a speed: A's trial frame and A's keep, delivered late, are refused as
+    stale and B's wheel runs B's gains, no trial; so are they on the comm timeout's ramp."""
+    rig = _trial_rig("trialvanish", comm_timeout_ms=500)
+    try:
+        trial = (gain_to_q23(0.003), gain_to_q23(0.015), 0)
+        frame, (_, (conn,)) = _sent(rig, p.T_TRIAL, trial + (60000, 3 * RPM_ONE,
+                                                             60 * RPM_ONE, 0))
+        keep = p.pack_command(p.T_KEEP, rig.next_seq(), (1, conn))  # made, never delivered
+        rig.step(150)  # A is gone: 0.6 s without a frame
+        assert _trial_state(rig) == (TRIAL_REVERTED, R_SILENCE)
+        assert rig.app.target_q4 > 0 and not rig.app.speed_held()  # on the ramp down
+        rig.send(keep)
+        assert rig.reply(p.T_KEEP, frame_seq(keep)) == ("nak", p.E_STALE, 1)
+        assert _replay(rig, frame, p.T_TRIAL)[0] == "nak"
+        assert _trial_state(rig) == (TRIAL_REVERTED, R_SILENCE)
+        for _ in range(40):  # the ramp to rest
+            rig.step(50)
+        assert rig.app.mode == MODE_IDLE and rig.app.pid.gains_q23() == _GAINS
+        rig.ok(p.T_CLEAR_FAULTS)
+        _hold(rig, 150, 300)  # host B
+        assert _replay(rig, frame, p.T_TRIAL) == ("nak", p.E_STALE, 7)
+        rig.send(keep)
+        assert rig.reply(p.T_KEEP, frame_seq(keep)) == ("nak", p.E_STALE, 1)
+        assert _trial_state(rig) == (TRIAL_REVERTED, R_SILENCE)
+        assert rig.ok(p.T_GET_GAINS) == _GAINS and rig.app.mode == MODE_SPEED
     finally:
         _done(rig)
 

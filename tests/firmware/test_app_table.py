@@ -144,13 +144,13 @@ def test_a_table_trial_runs_it_and_a_revert_restores_the_table_before_whole():
         _load(rig, _TABLE, run=0)  # held for the trial: nothing changes yet
         assert _running(rig)[0] == _OTHER and rig.app.pid.source() is before
         window = (60_000, 3 * RPM_ONE, 60 * RPM_ONE, 1)
-        rig.ok(p.T_TRIAL, _GAINS + window)
+        (conn,) = rig.ok(p.T_TRIAL, _GAINS + window)
         _hold(rig, 150, 100)
         st = dict(zip(p.REPLY[p.T_STATUS][1], rig.ok(p.T_STATUS)))
         assert st["trial"] == TRIAL_RUNNING
         points, entry = _running(rig)
         assert points == _TABLE and rig.ok(p.T_GET_GAINS) == grid(_TABLE)[entry]
-        rig.ok(p.T_KEEP, (0,))  # the host's verdict: revert
+        rig.ok(p.T_KEEP, (0, conn))  # the host's verdict: revert
         rig.step(2)
         st = dict(zip(p.REPLY[p.T_STATUS][1], rig.ok(p.T_STATUS)))
         assert (st["trial"], st["trial_reason"]) == (TRIAL_REVERTED, R_HOST)
@@ -161,16 +161,17 @@ def test_a_table_trial_runs_it_and_a_revert_restores_the_table_before_whole():
         # a table tried over a single set, kept
         rig.ok(p.T_SET_GAINS, _GAINS)
         _load(rig, _TABLE, run=0)
-        rig.ok(p.T_TRIAL, _GAINS + window)
+        (conn,) = rig.ok(p.T_TRIAL, _GAINS + window)
         rig.step(20)
-        rig.ok(p.T_KEEP, (1,))
+        rig.ok(p.T_KEEP, (1, conn))
         rig.step(20)
         st = dict(zip(p.REPLY[p.T_STATUS][1], rig.ok(p.T_STATUS)))
         assert st["trial"] == TRIAL_KEPT and _running(rig)[0] == _TABLE
         # and a single set tried over a table, reverted: the table comes back
-        rig.ok(p.T_TRIAL, (gain_to_q23(0.004), gain_to_q23(0.01), 0) + window[:3] + (0,))
+        (conn,) = rig.ok(p.T_TRIAL, (gain_to_q23(0.004), gain_to_q23(0.01), 0) + window[:3]
+                         + (0,))
         rig.step(20)
-        rig.ok(p.T_KEEP, (0,))
+        rig.ok(p.T_KEEP, (0, conn))
         rig.step(2)
         assert _running(rig)[0] == _TABLE
         assert rig.ok(p.T_GET_GAINS) == grid(_TABLE)[_entry(_TABLE, 150)]

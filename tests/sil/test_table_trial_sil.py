@@ -5,11 +5,13 @@ The board's supervisor reverts on the host's silence (reason "the host went sile
 the comm timeout ramps the wheel to rest, to exactly what ran before, whole.  The dead host's
 own frames, recorded off the wire, then arrive again: the trial frame twice (its retry while
 the trial runs), and its table and trial frames late (a USB buffer delivering them during the
-comm timeout's ramp, and at rest): none starts a trial."""
+comm timeout's ramp, and at rest): none starts a trial.  And a kept trial's keep, delivered
+again during the next `host trial`, does not keep that one: a keep is for its own trial."""
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import subprocess
 import sys
 import time
@@ -43,6 +45,8 @@ def files(tmp_path_factory):
     out = tmp_path_factory.mktemp("tabletrial")
     modelfile.write_model(out / "model.json", paper_model())
     gainsfile.write(out / "set.json", gains(*PREVIOUS_SET))
+    gainsfile.write(out / "good.json", gains(KP, KI, KD))
+    gainsfile.write(out / "wild.json", gains(10 * KP, 4 * KI, KD))  # the board reverts these
     return out, {"before": _table(out / "before.json", (0.8, 1.0, 1.15)),
                  "tried": _table(out / "tried.json", (0.9, 1.05, 1.1))}
 
@@ -78,12 +82,12 @@ class Wire:
         return out
 
     def replies(self, since: int) -> list[tuple[int, int, int]]:
-        """The board's replies to table and trial frames in its bytes from ``since`` (tx_log's
-        total) on: (ACK or NAK, the command, the NAK's error or 0)."""
+        """The board's replies to table, trial and keep frames in its bytes from ``since``
+        (tx_log's total) on: (ACK or NAK, the command, the NAK's error or 0)."""
         out: list[tuple[int, int, int]] = []
 
         def got(ftype, seq, payload):
-            if ftype in (p.T_ACK, p.T_NAK) and payload[0] in (p.T_TABLE, p.T_TRIAL):
+            if ftype in (p.T_ACK, p.T_NAK) and payload[0] in (p.T_TABLE, p.T_TRIAL, p.T_KEEP):
                 out.append((ftype, payload[0], payload[1] if ftype == p.T_NAK else 0))
 
         p.Decoder(got).feed(self.sim.tx_log.since(since)[0])
@@ -184,3 +188,53 @@ def test_a_table_trial_whose_host_vanishes_reverts_to_what_ran_before_whole(wire
         assert running is not None and running.points == tables["before"]
     idle = [d for t, _, d in sim.trace if t >= rest_s + 0.5]
     assert idle and max(idle) == 0
+
+
+
+def _host_trial(port: str, out, name: str, *extra: str) -> list[str]:
+    """`host trial` of gains file ``name`` from FROM_RPM, as a user types it."""
+    return [sys.executable, "-m", "host", "trial", port, str(out / name), "--model",
+            str(out / "model.json"), "--from-rpm", f"{FROM_RPM:g}", "--step-rpm",
+            f"{STEP_RPM:g}", "-o", str(out / f"{name}.csv"), "--json", *extra]
+
+
+def test_a_kept_trials_keep_delivered_again_does_not_keep_the_next_trial(wire, files):
+    """`host trial` keeps good gains; its keep frame, recorded off the wire, arrives again
+    (a late copy: a USB buffer, a second program) just after the next `host trial`, of
+    unstable gains (--force), started its trial.  The board refuses it (the keep carries the
+    connection id of the trial it is for, which the next trial's start changed), so its
+    supervisor still reverts the unstable gains itself and `host trial` says so."""
+    out, _ = files
+    sim = wire.sim
+    r = host("push", sim.port, str(out / "set.json"))
+    assert r.returncode == 0, r.stderr
+    start = len(wire.sent)
+    r = subprocess.run(_host_trial(sim.port, out, "good.json"), cwd=ROOT, capture_output=True,
+                       text=True, timeout=180)
+    assert r.returncode == 0, r.stderr
+    keep = next(c for t, c in wire.frames(start) if t == p.T_KEEP)
+    start, seen = len(wire.sent), sim.tx_log.total
+    proc = subprocess.Popen(_host_trial(sim.port, out, "wild.json", "--force"), cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not any(t == p.T_TRIAL for t, _ in wire.frames(start)):
+        assert proc.poll() is None, proc.communicate()
+        assert time.monotonic() < deadline, "the trial never started"
+        time.sleep(0.02)
+    sim.wait_until(sim.t_s + 0.05)  # the board took the trial frame and runs its trial
+    sim.host_send(keep)  # the earlier trial's keep, again
+    stdout, stderr = proc.communicate(timeout=180)
+    replies = wire.replies(seen)
+    print(f"\n[late keep] board's replies to the trial and keeps: {replies}; "
+          f"host: {stderr.strip().splitlines()[-1]}")
+    assert (p.T_NAK, p.T_KEEP, p.E_STALE) in replies, replies
+    assert (p.T_ACK, p.T_KEEP, 0) not in replies, replies
+    assert proc.returncode == 3, stderr
+    assert stderr.strip().splitlines()[-1].startswith(
+        "host: trial reverted: the board reverted the gains: "), stderr
+    result = json.loads(stdout)
+    assert result["kept"] is False and result["by"] == "board", result
+    with linkmod.Link(sim.port) as lnk:
+        st = linkmod.status(lnk)
+        ran = linkmod.gains(lnk)
+    assert st["trial"] == p.TRIAL_REVERTED and ran == (KP, KI, KD)  # the kept ones, still
