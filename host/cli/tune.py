@@ -107,7 +107,7 @@ def _parse_relay(text: str | None) -> zn.Ultimate | None:
 @click.option("--hall-avg", type=int, default=FirmwareConfig.hall_n_avg, show_default=True,
               help="Edges the hall estimator averages.")
 @click.option("--edge-jitter-us", type=float, default=plant.EDGE_JITTER_US, show_default=True,
-              help="Jitter of a hall edge's time stamp (IRQ latency), us.")
+              help="Std of a hall edge's time stamp error (IRQ latency), us.")
 @click.option("--relay", "relay_text", default=None,
               help="A relay test's KU,PU (or its JSON): adds its Ziegler–Nichols set.")
 @click.option("--seed", type=int, default=0, show_default=True)
