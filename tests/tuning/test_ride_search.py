@@ -12,11 +12,6 @@ from bench import bench_tune
 from host.tuning import choice, engine, firefly
 
 
-def _without_noise_limit(problem):
-    return dataclasses.replace(problem, limits=dataclasses.replace(
-        problem.limits, max_duty_noise=math.inf))
-
-
 def test_every_swarm_starts_from_the_given_sets_and_the_rest_is_random():
     bounds = firefly.Bounds.from_ranges([0.0, 0.0], [1.0, 1.0])
     first = []
@@ -51,6 +46,11 @@ def test_the_ride_starts_are_the_qualifying_textbook_sets_and_zn():
     np.testing.assert_allclose(np.array(problem.ride.starts), np.array(qualifying))
 
 
+def _without_noise_limit(problem: engine.Problem) -> engine.Problem:
+    return dataclasses.replace(problem, limits=dataclasses.replace(problem.limits,
+                                                                   max_duty_noise=math.inf))
+
+
 def test_the_ride_search_lands_in_the_best_basin_from_every_seed():
     """dead2 (a settings plant, not reported by the benchmark): the ride's cost has a PI
     plateau near 0.295 and a narrow PID valley near 0.225 behind the Ms limit; three random
@@ -60,8 +60,9 @@ def test_the_ride_search_lands_in_the_best_basin_from_every_seed():
 
     The duty noise limit lifted: the valley's floor has a duty noise of 0.057, above the
     default limit, which leaves of it a needle between the Ms limit and the noise limit
-    (docs/tuning.md, "The duty's noise: a hard limit"); this is the search's test on the
-    basins the Ms limit walls apart."""
+    (0.267) that these seeds reach from 3 of 7 (0.267-0.271), the others ending at 0.282 (a
+    PID at lower kp) or on the plateau (docs/tuning.md, "The duty's noise: a hard limit");
+    this is the search's test on the basins the Ms limit walls apart."""
     problem = _without_noise_limit(bench_tune.ride_problem(bench_tune.TUNING_PLANTS["dead2"]))
     found = [engine.search(problem, seed=s).result for s in [*range(6), 1009]]
     costs = np.array([r.cost for r in found])
@@ -85,10 +86,8 @@ def test_a_widened_ride_search_continues_from_its_best_instead_of_searching_agai
     Ku: the derivative's lead lets kp pass it); the search widens kp's bound and continues from
     its best (`engine.continued_settings`: a fifth of a search's evaluations), where it used to
     search the wider box again from scratch (twice the evaluations and the time), and ends
-    within 0.5 % of such a second search.
-
-    The duty noise limit lifted: under the default limit reson2's best sits inside the
-    default bounds (the limit caps kp first), and this is the test of the widening."""
+    within 0.5 % of such a second search.  The duty noise limit lifted: under it (0.05; the
+    optimum's is 0.118) the ride's set keeps kp inside the bound and nothing is widened."""
     problem = _without_noise_limit(bench_tune.ride_problem(bench_tune.TUNING_PLANTS["reson2"]))
     settings = engine.search_settings(problem)
     for seed in (2000, 2001):
@@ -119,9 +118,9 @@ def test_the_bench_compares_the_ride_search_with_scipy_de_on_the_same_cost():
 
 def test_host_tune_json_is_the_same_for_a_seed_through_a_widened_search(monkeypatch, tmp_path,
                                                                          capsys):
-    """`host tune MODEL --json` on reson2 (whose search widens kp's bound and continues): the
-    same document for the same seed, and the widening recorded in it (the duty noise limit
-    lifted: under the default one the search does not widen)."""
+    """`host tune MODEL --json` on reson2 (whose search widens kp's bound and continues, with
+    the duty noise limit lifted: under the default nothing is widened): the same document for
+    the same seed, and the widening recorded in it."""
     from host.cli import main
     from host.cli import tune as cmd_tune
 
