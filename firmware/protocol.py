@@ -17,7 +17,9 @@ from array import array
 
 from firmware.fixedpoint import GAIN_Q, KD_MAX, KI_MAX, KP_MAX, RPM_MAX_Q4, const
 
-VERSION = const(2)  # 2: commands that can start the motor carry the connection id
+# 2: commands that can start the motor carry the connection id; 3: trial carries it too and its
+# start changes it, keep carries the id its trial's ACK gave (both payloads grew)
+VERSION = const(3)
 MAX_FRAME = const(64)  # raw bytes, header to CRC; < 254 so COBS adds exactly one byte
 _MAX_PAYLOAD = const(60)  # MAX_FRAME - header - seq - crc
 TELEM_EXT_WIRE = const(22)  # wire bytes of one extended telemetry frame

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import random
 
-VERSION = 2  # docs/protocol.md: the header's protocol version
+VERSION = 3  # docs/protocol.md: the header's protocol version
 MAX_RAW = 64  # a frame, header to CRC
 DECODER_BUF = MAX_RAW + 1  # COBS adds one byte; beyond this the frame overflows
 KINDS = ("valid", "flip", "truncate", "concat", "junk", "no delimiter", "double delimiter")

@@ -16,6 +16,7 @@ from fuzzframes import (
     REPLY_BYTES,
     REQUEST_BYTES,
     SIZES,
+    VERSION,
     accepted_frames,
     classify,
     cobs,
@@ -35,7 +36,7 @@ N_FRAMES_CI = 20_000
 @st.composite
 def raw_frames(draw) -> bytes:
     ftype = draw(st.integers(0, 31))
-    version = draw(st.sampled_from([1, 1, 1, 0, 2, 7]))
+    version = draw(st.sampled_from([VERSION, VERSION, VERSION, 0, VERSION - 1, 7]))
     size = draw(st.integers(0, 60))
     body = bytes((version << 5 | ftype, draw(st.integers(0, 255)))) + draw(
         st.binary(min_size=size, max_size=size))

@@ -65,6 +65,7 @@ def test_embedded_micropython_vectors_match_the_json():
     assert {w for w, _ in mp.TELEMETRY} == wires
     assert mp.TELEMETRY_EXT[0] == VECTORS["telemetry_ext"][0]["wire"]
     assert {w for w, *_ in mp.COMMANDS} <= {v["wire"] for v in VECTORS["commands"]}
+    assert mp.OLD_KEEP in {v["wire"] for v in VECTORS["bad_frames"] if v["error"] == 4}
 
 
 def test_basic_telemetry_meets_the_rate_budget():

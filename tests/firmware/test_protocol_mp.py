@@ -9,20 +9,22 @@ from firmware import protocol_host as p
 
 # (wire hex, encode_telemetry_into args after the buffer)
 TELEMETRY = (
-    ("0252010101010101010103d93f00", (0, 0, 0, 0, 0, 0)),
-    ("095201e20440063e060480064b00", (1, 1250, 1600, 1598, 67108864, 0)),
-    ("0d52ff78560180ff7ff9ffdf2500", (255, 305419896, -32767, 32767, 134217728, 33)),
-    ("065207ffff6404fbff040382e600", (7, 65535, 100, -5, -5, 4)),
-    ("0452080309ff7f0180faffbb6100", (8, 3, 40000, -40000, 268435456, 258)),
+    ("0272010101010101010103e03200", (0, 0, 0, 0, 0, 0)),
+    ("097201e20440063e0604803f4600", (1, 1250, 1600, 1598, 67108864, 0)),
+    ("0d72ff78560180ff7ff9ffe62800", (255, 305419896, -32767, 32767, 134217728, 33)),
+    ("067207ffff6404fbff0403bbeb00", (7, 65535, 100, -5, -5, 4)),
+    ("0472080309ff7f0180faff826c00", (8, 3, 40000, -40000, 268435456, 258)),
 )
-TELEMETRY_EXT = ("0c530988134006dc0509404101020203fe0303365000",
+TELEMETRY_EXT = ("0c730988134006dc0509404101020203fe0303c38f00",
                  (9, 5000, 1600, 1500, 33554432, 65, 16777216, -16777216, 123456))
 # (wire hex, type, seq, request values)
 COMMANDS = (
-    ("094202c0f95aa5619f00", 2, 2, (-1600, 42330)),
-    ("0343030102800101026003621001038c2600", 3, 3, (8388608, 6291456, 4194)),
-    ("054606010403118c00", 6, 6, (1, 4)),
+    ("096202c0f95aa5549700", 2, 2, (-1600, 42330)),
+    ("03630301028001010260036210010311e900", 3, 3, (8388608, 6291456, 4194)),
+    ("056606010403193800", 6, 6, (1, 4)),
 )
+# protocol 2's keep (the keep byte only): a board of protocol 3 must say wrong version
+OLD_KEEP = "065830012e4700"
 
 
 class _Sink:
@@ -78,6 +80,12 @@ def test_command_vectors_encode_and_decode():
         assert (got_type, got_seq) == (ftype, seq)
         assert p.unpack_request(ftype, payload) == values
     assert dec.frames_ok == len(COMMANDS) and dec.bad_frames() == 0
+
+
+def test_the_previous_protocols_keep_is_wrong_version_not_bad_length():
+    dec, sink = _decoder()
+    dec.feed(bytes.fromhex(OLD_KEEP))
+    assert sink.frames == [] and sink.bad == [p.E_WRONG_VERSION] and dec.wrong_version == 1
 
 
 def test_decoder_split_and_concatenated():

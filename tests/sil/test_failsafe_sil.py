@@ -334,11 +334,11 @@ def test_bad_commands_are_refused_whole_through_the_pty(tmp_path):
     kd_too_big = p.RANGES[p.T_SET_GAINS][2][1] + 1  # kp and ki in range: none may apply
     ping = bytes([(p.VERSION << 5) | p.T_PING, 1])
     crc = p.crc16(ping, 0, 2)
-    v3 = bytes([(3 << 5) | p.T_PING, 2])
+    old = bytes([((p.VERSION - 1) << 5) | p.T_PING, 2])  # the previous protocol
     bad = [_wire(ping + bytes([crc >> 8, (crc & 0xFF) ^ 1])),  # bad CRC
            _wire(ping[:1]),  # too short
            p.encode(0x1F, 3),  # unknown type (0x1C..0x1F are free)
-           _wire(v3 + p.crc16(v3, 0, 2).to_bytes(2, "big")),  # protocol version 3
+           _wire(old + p.crc16(old, 0, 2).to_bytes(2, "big")),  # wrong version
            p.encode(p.T_SET_GAINS, 4, (1000).to_bytes(4, "little") * 2
                     + kd_too_big.to_bytes(4, "little"))]
     with threaded_sim() as sim:
