@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 import os
 import signal
@@ -85,6 +86,18 @@ def gains(kp_q23: int = 20_000, ki_q23: int = 90_000, kd_q23: int = 300, rate_hz
                            {"name": "itae", "horizon_s": 10.0, "setpoint_rpm": 200.0,
                             "units": "s^2"}, "0" * 64,
                            {"firefly": chosen, **(methods or {})})
+
+
+def table_file(path, gains_q23: tuple[int, int, int], rpms: tuple[float, ...],
+               scale: tuple[float, ...], kp_scale: float = 1.0) -> tuple:
+    """Write a gains file (`gains` of ``gains_q23``) whose schedule has that set's kp and ki
+    scaled by ``scale`` at ``rpms`` (and every kp by ``kp_scale``); its board points."""
+    kp, ki, kd = gains_q23
+    points = [{"rpm": r, "kp_q23": round(kp * s * kp_scale), "ki_q23": round(ki * s),
+               "kd_q23": kd} for r, s in zip(rpms, scale, strict=True)]
+    g = dataclasses.replace(gains(kp, ki, kd), schedule={"by": "setpoint", "points": points})
+    gainsfile.write(path, g)
+    return gainsfile.table(g)
 
 
 def paper_model() -> modelfile.Model:

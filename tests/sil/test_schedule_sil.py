@@ -6,15 +6,14 @@ table that ran before it whole."""
 
 from __future__ import annotations
 
-import dataclasses
 import json
 
 import pytest
-from hosttools import gains, host, paper_model, sim
+from hosttools import host, paper_model, sim, table_file
 
 from firmware.fixedpoint_host import rpm_to_q4
 from firmware.schedule import grid, index, steps
-from host.files import gainsfile, modelfile
+from host.files import modelfile
 from host.files.runlog import read_run
 
 SPEED = 4
@@ -25,11 +24,7 @@ RPMS = (150.0, 200.0, 250.0)
 def _table_file(path, scale: tuple[float, float, float], kp_scale: float = 1.0) -> tuple:
     """A gains file whose schedule has the firefly set scaled by ``scale`` at RPMS (and every
     kp by ``kp_scale``); its board points."""
-    points = [{"rpm": r, "kp_q23": round(KP * s * kp_scale), "ki_q23": round(KI * s),
-               "kd_q23": KD} for r, s in zip(RPMS, scale, strict=True)]
-    g = dataclasses.replace(gains(KP, KI, KD), schedule={"by": "setpoint", "points": points})
-    gainsfile.write(path, g)
-    return gainsfile.table(g)
+    return table_file(path, (KP, KI, KD), RPMS, scale, kp_scale)
 
 
 @pytest.fixture(scope="module")

@@ -10,14 +10,13 @@ again during the next `host trial`, does not keep that one: a keep is for its ow
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import subprocess
 import sys
 import time
 
 import pytest
-from hosttools import ROOT, gains, host, paper_model
+from hosttools import ROOT, gains, host, paper_model, table_file
 
 from firmware import protocol_host as p
 from firmware.config import Config
@@ -33,11 +32,7 @@ PREVIOUS_SET = (200_000, 100_000, 30_000)
 
 
 def _table(path, scale: tuple[float, float, float]) -> tuple:
-    points = [{"rpm": r, "kp_q23": round(KP * s), "ki_q23": round(KI * s), "kd_q23": KD}
-              for r, s in zip(RPMS, scale, strict=True)]
-    g = dataclasses.replace(gains(KP, KI, KD), schedule={"by": "setpoint", "points": points})
-    gainsfile.write(path, g)
-    return gainsfile.table(g)
+    return table_file(path, (KP, KI, KD), RPMS, scale)
 
 
 @pytest.fixture(scope="module")
