@@ -26,7 +26,7 @@ from host.cli.tune_methods import limits_text as _limits_text
 from host.cli.tune_methods import run_methods as _run_methods
 from host.errors import HostError
 from host.files import gainsfile
-from host.tuning import choice, firefly, limits, loopconfig, objectives, plant, zn
+from host.tuning import choice, engine, firefly, limits, loopconfig, objectives, plant, zn
 
 
 def predict(model_path: str, gains: gainsfile.Gains, q23: tuple[int, int, int],
@@ -206,21 +206,9 @@ def command(model_path, survey_path, method, objective, setpoint_rpm, from_rpm, 
 
 def _missed(problem, ev) -> str:
     """The hard limits a set misses, or "ok"."""
-    lim, m, row = problem.limits, ev.metrics, ev.row(0)
-    out = []
     if not ev.margins.stable[0]:
         return "unstable"
-    if row["ms"] > lim.max_ms:
-        out.append("Ms")
-    if row["gain_margin_db"] < lim.min_gain_margin_db:
-        out.append("GM")
-    if row["phase_margin_deg"] < lim.min_phase_margin_deg:
-        out.append("PM")
-    if not row.get("duty_noise", 0.0) <= lim.max_duty_noise:
-        out.append("noise")
-    if not math.isfinite(m.settling_time_s[0]):
-        out.append("settle")
-    return ",".join(out) or "ok"
+    return ",".join(engine.missed_limits(problem, ev)) or "ok"
 
 
 def _print_report(problem, results, best, model, ff_runs: FireflyRuns | None, widened,

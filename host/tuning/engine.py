@@ -340,15 +340,34 @@ def _hard_misses(m: metrics.StepMetrics, mg: discrete.Margins, noise: np.ndarray
     lim = problem.limits
     if lim is None:
         return np.zeros_like(m.itae)
+    each = _limit_misses(m, mg, noise, lim)
     with np.errstate(invalid="ignore"):
-        miss = np.maximum(0.0, mg.ms - lim.max_ms) / lim.max_ms
-        miss += np.maximum(0.0, lim.min_gain_margin_db - mg.gain_margin_db) / max(
-            lim.min_gain_margin_db, 1.0)
-        miss += np.maximum(0.0, lim.min_phase_margin_deg - mg.phase_margin_deg) / max(
-            lim.min_phase_margin_deg, 1.0)
-        miss += np.maximum(0.0, noise - lim.max_duty_noise) / lim.max_duty_noise
+        miss = each["Ms"] + each["GM"] + each["PM"] + each["noise"]
     miss = np.where(np.isfinite(miss), miss, 1e6)
-    return miss + np.where(np.isfinite(m.settling_time_s), 0.0, 1.0)
+    return miss + each["settle"]
+
+
+def _limit_misses(m: metrics.StepMetrics, mg: discrete.Margins, noise: np.ndarray,
+                  lim: Limits) -> dict[str, np.ndarray]:
+    """Each hard limit's relative violation per candidate, by the name the report gives it
+    (0 where it holds; nan or inf where a figure is not finite)."""
+    with np.errstate(invalid="ignore"):
+        return {"Ms": np.maximum(0.0, mg.ms - lim.max_ms) / lim.max_ms,
+                "GM": np.maximum(0.0, lim.min_gain_margin_db - mg.gain_margin_db) / max(
+                    lim.min_gain_margin_db, 1.0),
+                "PM": np.maximum(0.0, lim.min_phase_margin_deg - mg.phase_margin_deg) / max(
+                    lim.min_phase_margin_deg, 1.0),
+                "noise": np.maximum(0.0, noise - lim.max_duty_noise) / lim.max_duty_noise,
+                "settle": np.where(np.isfinite(m.settling_time_s), 0.0, 1.0)}
+
+
+def missed_limits(problem: Problem, ev: Evaluation, j: int = 0) -> list[str]:
+    """The names of the hard limits candidate ``j`` of ``ev`` misses ([] where all hold or
+    there are no limits): the same figures `score` penalises."""
+    if problem.limits is None:
+        return []
+    each = _limit_misses(ev.metrics, ev.margins, ev.duty_noise, problem.limits)
+    return [name for name, v in each.items() if not v[j] == 0]
 
 
 def _reference_penalty(m: metrics.StepMetrics, hill: HillMetrics,
